@@ -1,0 +1,224 @@
+//! Side-by-side timings: cbem-kernels vs candle 0.11.1's built-in path (conv3d = depth taps
+//! stacked into one conv2d, as in SPEC §8). Run with
+//! `cargo bench --bench conv [-- FILTER]`; `BENCH_RUNS` sets the number of timed runs.
+//! Our cases run first so that the VmHWM printed after our conv3d fwd+bwd is not inflated by
+//! candle's much larger im2col buffers.
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use cbem_kernels::{conv2d, conv3d, conv_transpose2d, Conv2dParams, Conv3dParams, ConvTranspose2dParams};
+use std::time::Instant;
+
+fn median_ms(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let mut t: Vec<f64> = (0..runs)
+        .map(|_| {
+            let a = Instant::now();
+            f().map(|_| a.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect::<Result<_>>()?;
+    t.sort_by(|a, b| a.total_cmp(b));
+    Ok(t[t.len() / 2])
+}
+
+fn vm_hwm_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// candle's stand-in for conv3d (stride 1): depth taps stacked into channels, one conv2d.
+fn candle_conv3d(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
+    let (n, c, d, h, wd) = x.dims5()?;
+    let (co, _, kd, kh, kw) = w.dims5()?;
+    let xp = x.pad_with_zeros(2, pad, pad)?;
+    let taps = (0..kd).map(|z| xp.narrow(2, z, d)).collect::<Result<Vec<_>>>()?;
+    let st = Tensor::cat(&taps, 1)?.permute((0, 2, 1, 3, 4))?.reshape((n * d, kd * c, h, wd))?;
+    let w2 = w.permute((0, 2, 1, 3, 4))?.reshape((co, kd * c, kh, kw))?;
+    let y = st.conv2d(&w2, pad, 1, 1, 1)?;
+    y.reshape((n, d, co, h, wd))?.permute((0, 2, 1, 3, 4))?.contiguous()
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Impl {
+    Ours,
+    Candle,
+}
+
+/// The reference net: 4 conv3x3 x 32 ch, ReLU between, MSE, AdamW lr 1e-3.
+struct TrainStep {
+    ws: Vec<Var>,
+    bs: Vec<Var>,
+    opt: AdamW,
+    x: Tensor,
+    t: Tensor,
+    which: Impl,
+}
+
+impl TrainStep {
+    fn new(which: Impl) -> Result<Self> {
+        let dev = Device::Cpu;
+        let mut ws = Vec::new();
+        let mut bs = Vec::new();
+        for i in 0..4 {
+            let cin = if i == 0 { 3 } else { 32 };
+            let scale = (1.0 / (cin * 9) as f64).sqrt();
+            ws.push(Var::from_tensor(&(Tensor::randn(0f32, 1., (32, cin, 3, 3), &dev)? * scale)?)?);
+            bs.push(Var::zeros(32, DType::F32, &dev)?);
+        }
+        let params = ParamsAdamW { lr: 1e-3, ..Default::default() };
+        let opt = AdamW::new(ws.iter().chain(&bs).cloned().collect(), params)?;
+        let x = Tensor::randn(0f32, 1., (2, 3, 256, 256), &dev)?;
+        let t = Tensor::randn(0f32, 1., (2, 32, 256, 256), &dev)?;
+        Ok(Self { ws, bs, opt, x, t, which })
+    }
+
+    fn step(&mut self) -> Result<f32> {
+        let mut y = self.x.clone();
+        for i in 0..4 {
+            let (w, b) = (self.ws[i].as_tensor(), self.bs[i].as_tensor());
+            y = match self.which {
+                Impl::Ours => conv2d(&y, w, Some(b), Conv2dParams::new(1, 1))?,
+                Impl::Candle => y.conv2d(w, 1, 1, 1, 1)?.broadcast_add(&b.reshape((1, 32, 1, 1))?)?,
+            };
+            if i < 3 {
+                y = y.relu()?;
+            }
+        }
+        let loss = (y - &self.t)?.sqr()?.mean_all()?;
+        self.opt.backward_step(&loss)?;
+        loss.to_scalar::<f32>()
+    }
+}
+
+struct Row {
+    name: &'static str,
+    gflop: f64,
+    ours: f64,
+    candle: f64,
+}
+
+fn main() -> Result<()> {
+    let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with("--"));
+    let runs: usize = std::env::var("BENCH_RUNS").ok().and_then(|s| s.parse().ok()).unwrap_or(5);
+    let on = |n: &str| filter.as_ref().is_none_or(|f| n.contains(f.as_str()));
+    let dev = Device::Cpu;
+    println!(
+        "threads: candle/rayon {} | runs {runs} (median) | tile {} KB",
+        candle_core::utils::get_num_threads(),
+        std::env::var("CBEM_KERNELS_TILE_KB").unwrap_or_else(|_| "default".into())
+    );
+
+    let x2 = Tensor::randn(0f32, 1., (2, 32, 256, 256), &dev)?;
+    let w2 = (Tensor::randn(0f32, 1., (32, 32, 3, 3), &dev)? * 0.1)?;
+    let f2 = 2.0 * 2.0 * 65536.0 * 32.0 * 32.0 * 9.0 / 1e9;
+    let x3 = Tensor::randn(0f32, 1., (1, 32, 24, 128, 128), &dev)?;
+    let w3 = (Tensor::randn(0f32, 1., (32, 32, 3, 3, 3), &dev)? * 0.1)?;
+    let f3 = 2.0 * 24.0 * 16384.0 * 32.0 * 32.0 * 27.0 / 1e9;
+    let p2 = Conv2dParams::new(1, 1);
+    let p3 = Conv3dParams::new(1, 1);
+
+    let fwd_bwd = |which: Impl, x: &Tensor, w: &Tensor, three: bool| -> Result<()> {
+        let (xv, wv) = (Var::from_tensor(x)?, Var::from_tensor(w)?);
+        let y = match (which, three) {
+            (Impl::Ours, false) => conv2d(xv.as_tensor(), wv.as_tensor(), None, p2)?,
+            (Impl::Ours, true) => conv3d(xv.as_tensor(), wv.as_tensor(), None, p3)?,
+            (Impl::Candle, false) => xv.as_tensor().conv2d(wv.as_tensor(), 1, 1, 1, 1)?,
+            (Impl::Candle, true) => candle_conv3d(xv.as_tensor(), wv.as_tensor(), 1)?,
+        };
+        let g = y.sqr()?.mean_all()?.backward()?;
+        let _ = (g.get(&xv).expect("dx"), g.get(&wv).expect("dw"));
+        Ok(())
+    };
+    let run_case = |name: &str, which: Impl| -> Result<f64> {
+        let slow = which == Impl::Candle && name.starts_with("conv3d");
+        let n = if slow { runs.min(3) } else { runs };
+        match name {
+            "conv2d-fwd" => median_ms(n, || {
+                match which {
+                    Impl::Ours => conv2d(&x2, &w2, None, p2)?,
+                    Impl::Candle => x2.conv2d(&w2, 1, 1, 1, 1)?,
+                };
+                Ok(())
+            }),
+            "conv2d-fwd+bwd" => median_ms(n, || fwd_bwd(which, &x2, &w2, false)),
+            "conv_transpose2d" => median_ms(n, || {
+                match which {
+                    Impl::Ours => conv_transpose2d(&x2, &w2, None, ConvTranspose2dParams::new(1, 1, 0))?,
+                    Impl::Candle => x2.conv_transpose2d(&w2, 1, 0, 1, 1)?,
+                };
+                Ok(())
+            }),
+            "conv3d-fwd" => median_ms(n, || {
+                match which {
+                    Impl::Ours => conv3d(&x3, &w3, None, p3)?,
+                    Impl::Candle => candle_conv3d(&x3, &w3, 1)?,
+                };
+                Ok(())
+            }),
+            "conv3d-fwd+bwd" => median_ms(n, || fwd_bwd(which, &x3, &w3, true)),
+            "train-step" => {
+                let mut ts = TrainStep::new(which)?;
+                median_ms(n, || ts.step().map(|_| ()))
+            }
+            _ => unreachable!(),
+        }
+    };
+    // Forward + data grad + weight grad; the first train layer needs no data grad.
+    let train_flops = {
+        let first = 2.0 * 2.0 * 65536.0 * 32.0 * 27.0 / 1e9;
+        (first + 3.0 * f2) + (first + 3.0 * f2) + 3.0 * f2
+    };
+    let mut rows: Vec<Row> = [
+        ("conv2d-fwd", f2),
+        ("conv2d-fwd+bwd", 3.0 * f2),
+        ("conv_transpose2d", f2),
+        ("conv3d-fwd", f3),
+        ("conv3d-fwd+bwd", 3.0 * f3),
+        ("train-step", train_flops),
+    ]
+    .into_iter()
+    .filter(|(n, _)| on(n))
+    .map(|(name, gflop)| Row { name, gflop, ours: f64::NAN, candle: f64::NAN })
+    .collect();
+
+    for r in rows.iter_mut() {
+        r.ours = run_case(r.name, Impl::Ours)?;
+        if r.name == "conv3d-fwd+bwd" {
+            println!("peak RSS (VmHWM) after our conv3d fwd+bwd: {:.0} MB", vm_hwm_mb());
+        }
+    }
+    // Cross-check before timing candle: the stacked-conv2d stand-in must agree with ours.
+    if on("conv3d") {
+        let a = conv3d(&x3, &w3, None, p3)?;
+        let b = candle_conv3d(&x3, &w3, 1)?;
+        let d = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        println!("conv3d ours vs stacked conv2d: max abs diff {d:.2e}");
+    }
+    if std::env::var("BENCH_SKIP_CANDLE").is_err() {
+        for r in rows.iter_mut() {
+            r.candle = run_case(r.name, Impl::Candle)?;
+        }
+    }
+    println!("\n| case | GFLOP | ours ms | ours GFLOP/s | candle ms | candle GFLOP/s | speed-up |");
+    println!("|---|---|---|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| {} | {:.2} | {:.1} | {:.0} | {:.1} | {:.0} | {:.1}x |",
+            r.name,
+            r.gflop,
+            r.ours,
+            r.gflop / r.ours * 1e3,
+            r.candle,
+            r.gflop / r.candle * 1e3,
+            r.candle / r.ours
+        );
+    }
+    println!("final VmHWM: {:.0} MB", vm_hwm_mb());
+    Ok(())
+}

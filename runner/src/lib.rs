@@ -1,0 +1,13 @@
+//! `cbem-run`: the standalone onnxruntime runner for cbem-stereo models.
+//!
+//! It never depends on candle: it shares only the candle-free part of `cbem` (raster and dataset
+//! I/O, metrics, the model manifest) and runs the exported ONNX graphs with onnxruntime, loaded at
+//! run time from a shared library (see [`ortlib`]).
+
+pub mod cli;
+pub mod error;
+pub mod model;
+pub mod ortlib;
+pub mod preview;
+
+pub use error::{Error, Result};

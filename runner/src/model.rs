@@ -1,0 +1,167 @@
+//! Model folders and the onnxruntime session that runs their core graph.
+
+use crate::error::{Error, Result};
+use cbem::data::raster::Plane;
+use cbem::manifest::Manifest;
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::Session;
+use ort::value::{TensorElementType, TensorRef, ValueType};
+use std::path::{Path, PathBuf};
+
+/// The project root as seen at compile time, so that the default models are found from any working
+/// directory when the binary runs from its build folder.
+pub const PROJECT_ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+
+/// Names of the core graph's inputs, in the order the contract defines them.
+pub const INPUTS: [&str; 2] = ["left", "right"];
+/// Names of the core graph's outputs.
+pub const OUTPUTS: [&str; 2] = ["disparity", "sigma"];
+
+/// The model folder used when `--model` is not given: `models/default` if present, else
+/// `models/tiny`, each looked up under the project root and then next to the executable.
+pub fn default_model_dir() -> Result<PathBuf> {
+    let exe_dir = std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf));
+    let mut bases = vec![PathBuf::from(PROJECT_ROOT)];
+    bases.extend(exe_dir);
+    let mut tried = Vec::new();
+    for name in ["models/default", "models/tiny"] {
+        for base in &bases {
+            let dir = base.join(name);
+            if dir.join(cbem::manifest::MANIFEST_FILE).is_file() {
+                return Ok(std::fs::canonicalize(&dir).unwrap_or(dir));
+            }
+            tried.push(dir.display().to_string());
+        }
+    }
+    Err(Error::Usage(format!(
+        "no --model given and no default model folder found (tried {})",
+        tried.join(", ")
+    )))
+}
+
+/// One loaded model: its manifest and an onnxruntime session on its core graph, built once and
+/// reused for every pair because session creation (graph optimisation) dominates small runs.
+pub struct Engine {
+    dir: PathBuf,
+    manifest: Manifest,
+    session: Session,
+}
+
+impl Engine {
+    /// Reads `dir/model.json`, checks the listed files' sha256, builds the session with `threads`
+    /// intra-op threads and full graph optimisation, and checks the graph against the contract.
+    pub fn load(env: &ort::environment::Environment, dir: &Path, threads: usize) -> Result<Self> {
+        if !dir.is_dir() {
+            return Err(Error::model(dir, "folder does not exist"));
+        }
+        let manifest = Manifest::load(dir).map_err(|e| Error::model(dir, e.to_string()))?;
+        manifest.verify(dir).map_err(|e| Error::model(dir, e.to_string()))?;
+        let core = dir.join(&manifest.core.file);
+        let ctx = || format!("model {}: building the onnxruntime session", dir.display());
+        let session = Session::builder(env)
+            .and_then(|b| b.with_optimization_level(GraphOptimizationLevel::Level3).map_err(ort::Error::<()>::from))
+            .and_then(|b| b.with_intra_threads(threads).map_err(ort::Error::<()>::from))
+            .and_then(|b| b.with_inter_threads(1).map_err(ort::Error::<()>::from))
+            .map_err(|e| Error::ort(ctx(), e))?
+            .commit_from_file(&core)
+            .map_err(|e| Error::ort(format!("model {}: loading {}", dir.display(), manifest.core.file), e))?;
+        check_outlets(dir, "input", session.inputs().iter().map(|o| (o.name(), o.dtype())), &INPUTS)?;
+        check_outlets(dir, "output", session.outputs().iter().map(|o| (o.name(), o.dtype())), &OUTPUTS)?;
+        Ok(Engine { dir: dir.to_path_buf(), manifest, session })
+    }
+
+    /// The model's manifest.
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// The model folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Runs the core graph on one pair of intensity planes and returns (disparity, sigma), both the
+    /// size of the input, disparity signed in pixels of the left view.
+    pub fn run(&mut self, left: &Plane, right: &Plane) -> Result<(Plane, Plane)> {
+        if (left.width, left.height) != (right.width, right.height) {
+            return Err(cbem::Error::SizeMismatch {
+                what: "left and right views".into(),
+                a_w: left.width,
+                a_h: left.height,
+                b_w: right.width,
+                b_h: right.height,
+            }
+            .into());
+        }
+        let (w, h) = (left.width, left.height);
+        let min = self.manifest.min_size;
+        if w < min || h < min {
+            return Err(Error::Usage(format!(
+                "input is {w}x{h} but model {} needs at least {min}x{min}",
+                self.dir.display()
+            )));
+        }
+        if left.data.len() != w * h || right.data.len() != w * h {
+            return Err(Error::Usage(format!("plane data does not match its {w}x{h} size")));
+        }
+        let shape = [1usize, 1, h, w];
+        let lt = TensorRef::from_array_view((shape, left.data.as_slice()))
+            .map_err(|e| Error::ort("preparing the left input", e))?;
+        let rt = TensorRef::from_array_view((shape, right.data.as_slice()))
+            .map_err(|e| Error::ort("preparing the right input", e))?;
+        let dir = self.dir.clone();
+        let outputs = self
+            .session
+            .run(ort::inputs!["left" => lt, "right" => rt])
+            .map_err(|e| Error::ort(format!("model {}: running the core graph on {w}x{h}", dir.display()), e))?;
+        let extract = |name: &str| -> Result<Plane> {
+            let value = outputs
+                .get(name)
+                .ok_or_else(|| Error::model(&dir, format!("graph returned no output {name:?}")))?;
+            let arr = value
+                .try_extract_array::<f32>()
+                .map_err(|e| Error::ort(format!("model {}: reading output {name:?}", dir.display()), e))?;
+            if arr.shape() != shape {
+                return Err(Error::model(
+                    &dir,
+                    format!("output {name:?} has shape {:?}, the contract wants {shape:?}", arr.shape()),
+                ));
+            }
+            Ok(Plane { width: w, height: h, data: arr.iter().copied().collect() })
+        };
+        let disparity = extract(OUTPUTS[0])?;
+        let sigma = extract(OUTPUTS[1])?;
+        Ok((disparity, sigma))
+    }
+}
+
+/// Checks that a graph's inputs or outputs are exactly `want`, all f32 tensors of rank 4.
+fn check_outlets<'a>(
+    dir: &Path,
+    kind: &str,
+    got: impl Iterator<Item = (&'a str, &'a ValueType)>,
+    want: &[&str],
+) -> Result<()> {
+    let got: Vec<(&str, &ValueType)> = got.collect();
+    let names: Vec<&str> = got.iter().map(|(n, _)| *n).collect();
+    let mut sorted_got = names.clone();
+    sorted_got.sort_unstable();
+    let mut sorted_want = want.to_vec();
+    sorted_want.sort_unstable();
+    if sorted_got != sorted_want {
+        return Err(Error::model(
+            dir,
+            format!("graph {kind}s are {names:?} but a core model must have {want:?} (not a cbem core model?)"),
+        ));
+    }
+    for (name, ty) in got {
+        let ok = match ty {
+            ValueType::Tensor { ty, shape, .. } => *ty == TensorElementType::Float32 && shape.len() == 4,
+            _ => false,
+        };
+        if !ok {
+            return Err(Error::model(dir, format!("graph {kind} {name:?} is {ty}, the contract wants f32 [1,1,H,W]")));
+        }
+    }
+    Ok(())
+}

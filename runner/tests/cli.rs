@@ -1,0 +1,318 @@
+//! End-to-end tests of the `cbem-run` binary on the committed ONNX fixtures
+//! (`tests/fixtures/make_fixture.py`): one successful run that checks the output, and one test per
+//! failure mode, each asserting a single helpful `error:` line, exit code 1, no panic, and no output
+//! file left behind.
+
+use cbem::data::raster::{read_disparity, read_raster, write_raster_tiff, GeoTags, Raster};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The fixture's constant disparity (see make_fixture.py).
+const FIXTURE_DISP: f32 = 2.5;
+const W: u32 = 16;
+const H: u32 = 12;
+
+/// The onnxruntime library, found exactly as the runner finds it. Absent means the checkout was not
+/// set up: fail loudly rather than skip, so a CI without the library cannot pass by accident.
+fn ort_lib() -> PathBuf {
+    match cbem_runner::ortlib::locate(None) {
+        Ok(l) => l.path,
+        Err(e) => panic!("these tests need onnxruntime: {e} (run scripts/setup-ort.sh first)"),
+    }
+}
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+}
+
+fn cbem_run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_cbem-run"))
+        .args(args)
+        .env_remove("ORT_DYLIB_PATH")
+        .output()
+        .expect("cannot start cbem-run")
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 temp path")
+}
+
+/// A textured left view and the right view shifted by 2 px, as 8-bit grey PNGs.
+fn write_pair(dir: &Path, w: u32, h: u32) -> (PathBuf, PathBuf) {
+    let f = |x: u32, y: u32| ((x * 37 + y * 91 + (x * y) % 13) % 256) as u8;
+    let left = image::GrayImage::from_fn(w, h, |x, y| image::Luma([f(x, y)]));
+    let right = image::GrayImage::from_fn(w, h, |x, y| image::Luma([f(x + 2, y)]));
+    let (lp, rp) = (dir.join("left.png"), dir.join("right.png"));
+    left.save(&lp).unwrap();
+    right.save(&rp).unwrap();
+    (lp, rp)
+}
+
+/// Runs `infer` on the fixture model with the real library unless `extra` overrides it.
+fn infer(left: &Path, right: &Path, out: &Path, extra: &[&str]) -> Output {
+    let lib = ort_lib();
+    let model = fixture("shift");
+    let mut args = vec!["infer", "--model", s(&model), "--left", s(left), "--right", s(right), "--out", s(out)];
+    if !extra.contains(&"--ort-lib") {
+        args.extend(["--ort-lib", s(&lib)]);
+    }
+    args.extend_from_slice(extra);
+    cbem_run(&args)
+}
+
+/// The failure contract: exit code 1, exactly one `error:` line containing `phrase`, no panic.
+fn assert_one_line_error(out: &Output, phrase: &str) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "exit status {:?}, stderr: {stderr}", out.status);
+    assert!(!stderr.contains("panicked"), "panic: {stderr}");
+    let lines: Vec<&str> = stderr.lines().collect();
+    assert_eq!(lines.len(), 1, "want exactly one stderr line, got: {stderr}");
+    assert!(lines[0].starts_with("error: "), "{stderr}");
+    assert!(
+        lines[0].to_lowercase().contains(&phrase.to_lowercase()),
+        "stderr {stderr:?} lacks {phrase:?}"
+    );
+}
+
+/// No output under its final name and no temporary sibling left in `dir`.
+fn assert_no_output(dir: &Path, out: &Path) {
+    assert!(!out.exists(), "{} was left behind", out.display());
+    for e in std::fs::read_dir(dir).unwrap() {
+        let name = e.unwrap().file_name().to_string_lossy().into_owned();
+        assert!(!name.ends_with(".tmp"), "temporary file {name} left in {}", dir.display());
+    }
+}
+
+#[test]
+fn infer_writes_disparity_preview_and_keeps_geotags() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    // Re-save the left view as a GeoTIFF so that the tags' round trip can be checked.
+    let mut raster = read_raster(&l).unwrap();
+    let geo = GeoTags {
+        pixel_scale: Some(vec![0.3, 0.3, 0.0]),
+        tiepoint: Some(vec![0.0, 0.0, 0.0, 500000.0, 4000000.0, 0.0]),
+        key_directory: Some(vec![1, 1, 0, 1, 3072, 0, 1, 32617]),
+        ..GeoTags::default()
+    };
+    raster.geo = Some(geo.clone());
+    let lt = dir.path().join("left.tif");
+    write_raster_tiff(&lt, &raster).unwrap();
+
+    let out = dir.path().join("disp.tif");
+    let png = dir.path().join("disp.png");
+    let res = infer(&lt, &r, &out, &["--preview", s(&png), "--threads", "1"]);
+    let stdout = String::from_utf8_lossy(&res.stdout);
+    assert!(res.status.success(), "stderr: {}", String::from_utf8_lossy(&res.stderr));
+    assert!(stdout.contains("Mpx/s"), "no timing in {stdout}");
+
+    let disp = read_disparity(&out).unwrap();
+    assert_eq!((disp.width, disp.height), (W as usize, H as usize));
+    assert!(disp.data.iter().all(|&v| v == FIXTURE_DISP), "values {:?}", &disp.data[..4]);
+    let back = read_raster(&out).unwrap();
+    assert_eq!(back.geo.as_ref(), Some(&geo));
+
+    let preview = image::open(&png).unwrap();
+    assert_eq!(preview.width(), W);
+    assert!(preview.height() > H, "preview should carry a legend strip below the image");
+}
+
+#[test]
+fn infer_json_report_is_one_document() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let out = dir.path().join("disp.tif");
+    let res = infer(&l, &r, &out, &["--json"]);
+    assert!(res.status.success(), "stderr: {}", String::from_utf8_lossy(&res.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&res.stdout).expect("stdout is one JSON document");
+    assert_eq!(v["width"], W);
+    assert_eq!(v["height"], H);
+    assert!(v["timings"]["infer_ms"].is_number());
+}
+
+#[test]
+fn missing_input_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, _) = write_pair(dir.path(), W, H);
+    let out = dir.path().join("disp.tif");
+    let res = infer(&l, &dir.path().join("nope.png"), &out, &[]);
+    assert_one_line_error(&res, "nope.png: No such file");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn left_and_right_of_different_sizes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, _) = write_pair(dir.path(), W, H);
+    let sub = dir.path().join("small");
+    std::fs::create_dir(&sub).unwrap();
+    let (_, r) = write_pair(&sub, W - 2, H);
+    let out = dir.path().join("disp.tif");
+    let res = infer(&l, &r, &out, &[]);
+    assert_one_line_error(&res, "size mismatch");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn corrupt_tiff_random_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, r) = write_pair(dir.path(), W, H);
+    let bad = dir.path().join("bad.tif");
+    let bytes: Vec<u8> = (0..4096u32).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect();
+    std::fs::write(&bad, bytes).unwrap();
+    let out = dir.path().join("disp.tif");
+    let res = infer(&bad, &r, &out, &[]);
+    assert_one_line_error(&res, "cannot decode");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn corrupt_tiff_valid_header_garbage_body() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, r) = write_pair(dir.path(), W, H);
+    let bad = dir.path().join("bad.tif");
+    let mut bytes = b"II*\0\x08\0\0\0".to_vec();
+    bytes.extend((0..512u32).map(|i| (i.wrapping_mul(40503) >> 7) as u8));
+    std::fs::write(&bad, bytes).unwrap();
+    let out = dir.path().join("disp.tif");
+    let res = infer(&bad, &r, &out, &[]);
+    assert_one_line_error(&res, "bad.tif");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn truncated_tiff() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), 64, 64);
+    let raster = read_raster(&l).unwrap();
+    let full = dir.path().join("full.tif");
+    write_raster_tiff(&full, &raster).unwrap();
+    let bytes = std::fs::read(&full).unwrap();
+    let cut = dir.path().join("cut.tif");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let out = dir.path().join("disp.tif");
+    let res = infer(&cut, &r, &out, &[]);
+    assert_one_line_error(&res, "cut.tif");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn unsupported_band_count_grey_alpha_png() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, r) = write_pair(dir.path(), W, H);
+    let la = image::GrayAlphaImage::from_fn(W, H, |x, _| image::LumaA([(x * 10) as u8, 255]));
+    let lp = dir.path().join("la.png");
+    la.save(&lp).unwrap();
+    let out = dir.path().join("disp.tif");
+    let res = infer(&lp, &r, &out, &[]);
+    assert_one_line_error(&res, "2 bands");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn nan_pixels_in_float_tiff() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, r) = write_pair(dir.path(), W, H);
+    let mut data: Vec<f32> = (0..W * H).map(|i| (i % 7) as f32 / 7.0).collect();
+    data[5] = f32::NAN;
+    let lp = dir.path().join("nan.tif");
+    let file = std::fs::File::create(&lp).unwrap();
+    let mut enc = tiff::encoder::TiffEncoder::new(file).unwrap();
+    enc.write_image::<tiff::encoder::colortype::Gray32Float>(W, H, &data).unwrap();
+    let out = dir.path().join("disp.tif");
+    let res = infer(&lp, &r, &out, &[]);
+    assert_one_line_error(&res, "non-finite");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn missing_onnxruntime_library() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let out = dir.path().join("disp.tif");
+    let res = infer(&l, &r, &out, &["--ort-lib", "/nonexistent/libonnxruntime.so"]);
+    assert_one_line_error(&res, "scripts/setup-ort.sh");
+    assert_no_output(dir.path(), &out);
+}
+
+/// Some shared library that is certainly not onnxruntime.
+fn other_system_library() -> PathBuf {
+    let candidates = [
+        "/lib/x86_64-linux-gnu/libz.so.1",
+        "/usr/lib/x86_64-linux-gnu/libz.so.1",
+        "/lib/x86_64-linux-gnu/libm.so.6",
+        "/usr/lib/x86_64-linux-gnu/libm.so.6",
+        "/lib64/libm.so.6",
+        "/usr/lib64/libm.so.6",
+        "/lib/aarch64-linux-gnu/libm.so.6",
+    ];
+    candidates
+        .iter()
+        .map(PathBuf::from)
+        .find(|p| p.is_file())
+        .expect("no system shared library found to stand in for a wrong onnxruntime")
+}
+
+#[test]
+fn wrong_library_is_not_onnxruntime() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let fake = dir.path().join("libonnxruntime.so");
+    std::fs::copy(other_system_library(), &fake).unwrap();
+    let out = dir.path().join("disp.tif");
+    let res = infer(&l, &r, &out, &["--ort-lib", s(&fake)]);
+    assert_one_line_error(&res, "not an onnxruntime library");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn bogus_library_file_is_not_loadable() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let fake = dir.path().join("libonnxruntime.so");
+    std::fs::write(&fake, b"this is not an ELF file").unwrap();
+    let out = dir.path().join("disp.tif");
+    let res = infer(&l, &r, &out, &["--ort-lib", s(&fake)]);
+    assert_one_line_error(&res, "cannot be loaded as a shared library");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn model_folder_without_core_onnx() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let model = dir.path().join("model");
+    std::fs::create_dir(&model).unwrap();
+    std::fs::copy(fixture("shift/model.json"), model.join("model.json")).unwrap();
+    let out = dir.path().join("disp.tif");
+    let res = infer(&l, &r, &out, &["--model", s(&model)]);
+    assert_one_line_error(&res, "core.onnx but the file is missing");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn model_with_wrong_inputs_is_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let out = dir.path().join("disp.tif");
+    let model = fixture("badio");
+    let res = infer(&l, &r, &out, &["--model", s(&model)]);
+    assert_one_line_error(&res, "must have [\"left\", \"right\"]");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn unwritable_output_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let out = PathBuf::from("/nonexistent-dir/x.tif");
+    let res = infer(&l, &r, &out, &[]);
+    assert_one_line_error(&res, "does not exist");
+    assert!(!out.exists());
+}
+
+#[test]
+fn usage_error_is_one_line() {
+    let res = cbem_run(&["infer", "--left", "a.png"]);
+    assert_one_line_error(&res, "--help");
+}

@@ -1,0 +1,168 @@
+//! Training-time augmentation: random crops and per-view photometric jitter.
+
+use super::dataset::StereoSample;
+use super::raster::Plane;
+use rand::Rng;
+
+/// Crops the same `w` x `h` window out of both views and the ground truth.
+///
+/// Rectified pairs share rows and a disparity is a horizontal offset between the views' own
+/// coordinates, so one window for both keeps every disparity value valid unchanged. Where the
+/// image is smaller than the crop in a dimension, that dimension is kept whole (the result is
+/// smaller than asked, never padded): padding would invent pixels the losses would then fit.
+/// The GeoTIFF tags are dropped because the tie point no longer applies to the window.
+pub fn random_crop(sample: &StereoSample, w: usize, h: usize, rng: &mut impl Rng) -> StereoSample {
+    let (iw, ih) = (sample.left.width, sample.left.height);
+    let (cw, ch) = (w.min(iw), h.min(ih));
+    let x0 = if iw > cw {
+        rng.random_range(0..=iw - cw)
+    } else {
+        0
+    };
+    let y0 = if ih > ch {
+        rng.random_range(0..=ih - ch)
+    } else {
+        0
+    };
+    StereoSample {
+        name: sample.name.clone(),
+        left: sample.left.crop(x0, y0, cw, ch),
+        right: sample.right.crop(x0, y0, cw, ch),
+        disp: sample.disp.as_ref().map(|d| d.crop(x0, y0, cw, ch)),
+        geo: None,
+    }
+}
+
+/// Random radiometric change applied to each view independently (satellite views are taken
+/// minutes or days apart, under different sun and atmosphere): v' = gain * v^gamma + offset +
+/// noise, clamped to [0, 1]. Each range is (low, high), sampled uniformly per call.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PhotometricAug {
+    /// Multiplicative gain range.
+    pub gain: (f32, f32),
+    /// Additive offset range.
+    pub offset: (f32, f32),
+    /// Gamma exponent range.
+    pub gamma: (f32, f32),
+    /// Standard deviation of the added Gaussian noise (the std itself is drawn in [0, this]).
+    pub noise_std: f32,
+}
+
+impl Default for PhotometricAug {
+    fn default() -> Self {
+        PhotometricAug {
+            gain: (0.8, 1.2),
+            offset: (-0.05, 0.05),
+            gamma: (0.8, 1.25),
+            noise_std: 0.02,
+        }
+    }
+}
+
+fn uniform(rng: &mut impl Rng, (lo, hi): (f32, f32)) -> f32 {
+    // Not `random_range`: that panics on an empty range, and a config with lo == hi is valid.
+    lo + (hi - lo) * rng.random::<f32>()
+}
+
+/// One standard normal sample (Box-Muller), to avoid a dependency on rand_distr.
+pub(crate) fn gaussian(rng: &mut impl Rng) -> f32 {
+    let u1: f32 = 1.0 - rng.random::<f32>(); // (0, 1]
+    let u2: f32 = rng.random::<f32>();
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+}
+
+impl PhotometricAug {
+    /// Applies one random draw of the transform to `plane` in place.
+    pub fn apply(&self, plane: &mut Plane, rng: &mut impl Rng) {
+        let gain = uniform(rng, self.gain);
+        let offset = uniform(rng, self.offset);
+        let gamma = uniform(rng, self.gamma).max(1e-3);
+        let std = self.noise_std.max(0.0) * rng.random::<f32>();
+        for v in plane.data.iter_mut() {
+            let base = v.clamp(0.0, 1.0).powf(gamma);
+            let n = if std > 0.0 { std * gaussian(rng) } else { 0.0 };
+            *v = (gain * base + offset + n).clamp(0.0, 1.0);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn sample(w: usize, h: usize) -> StereoSample {
+        let ramp = |k: f32| Plane::new(w, h, (0..w * h).map(|i| i as f32 * k).collect());
+        StereoSample {
+            name: "s".into(),
+            left: ramp(1.0),
+            right: ramp(2.0),
+            disp: Some(ramp(3.0)),
+            geo: None,
+        }
+    }
+
+    #[test]
+    fn crop_uses_one_window() {
+        let s = sample(40, 30);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut seen = std::collections::HashSet::new();
+        for _ in 0..20 {
+            let c = random_crop(&s, 16, 8, &mut rng);
+            assert_eq!((c.left.width, c.left.height), (16, 8));
+            let i0 = c.left.data[0];
+            // The same source pixel in every plane.
+            assert_eq!(c.right.data[0], 2.0 * i0);
+            assert_eq!(c.disp.as_ref().unwrap().data[0], 3.0 * i0);
+            let (x0, y0) = (i0 as usize % 40, i0 as usize / 40);
+            assert!(x0 + 16 <= 40 && y0 + 8 <= 30);
+            assert_eq!(c.left.get(15, 7), ((y0 + 7) * 40 + x0 + 15) as f32);
+            seen.insert((x0, y0));
+        }
+        assert!(seen.len() > 5, "crops should vary");
+        let whole = random_crop(&s, 64, 8, &mut rng);
+        assert_eq!((whole.left.width, whole.left.height), (40, 8));
+    }
+
+    #[test]
+    fn photometric_deterministic_and_bounded() {
+        let aug = PhotometricAug {
+            gain: (0.5, 2.0),
+            offset: (-0.3, 0.3),
+            ..Default::default()
+        };
+        let base = Plane::new(64, 4, (0..256).map(|i| i as f32 / 255.0).collect());
+        let run = |seed| {
+            let mut p = base.clone();
+            aug.apply(&mut p, &mut ChaCha8Rng::seed_from_u64(seed));
+            p
+        };
+        assert_eq!(run(7), run(7));
+        assert_ne!(run(7), run(8));
+        for seed in 0..20 {
+            let p = run(seed);
+            assert!(p.data.iter().all(|v| (0.0..=1.0).contains(v)));
+            assert_ne!(p, base);
+        }
+        // Identity settings leave the image unchanged.
+        let id = PhotometricAug {
+            gain: (1.0, 1.0),
+            offset: (0.0, 0.0),
+            gamma: (1.0, 1.0),
+            noise_std: 0.0,
+        };
+        let mut p = base.clone();
+        id.apply(&mut p, &mut ChaCha8Rng::seed_from_u64(3));
+        assert_eq!(p, base);
+    }
+
+    #[test]
+    fn gaussian_moments() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let xs: Vec<f32> = (0..20000).map(|_| gaussian(&mut rng)).collect();
+        let m = xs.iter().sum::<f32>() / xs.len() as f32;
+        let v = xs.iter().map(|x| (x - m) * (x - m)).sum::<f32>() / xs.len() as f32;
+        assert!(m.abs() < 0.03 && (v - 1.0).abs() < 0.05, "{m} {v}");
+    }
+}

@@ -1,0 +1,74 @@
+//! `cbem export`: a trained run folder -> a model folder the runner executes
+//! (`core.onnx`, `core.safetensors`, `model.json` with checksums, config and provenance).
+
+use crate::error::{Error, Result};
+use crate::fsutil;
+use crate::manifest::{sha256_file, DispRange, FileEntry, Manifest, FORMAT_VERSION};
+use crate::train::{files, load_run, named_vars, save_tensors, Latest};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// How the runner must prepare each view; the network standardises per image itself.
+pub const INPUT_DESCRIPTION: &str = "one intensity band in [0,1]: mean of the first three bands \
+(or the single band) divided by the bit depth's full scale; per-image standardisation happens \
+inside the graph";
+
+/// Exports the run at `run` into the model folder `out` (created if needed).
+pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {
+    let (rc, vm, model) = load_run(run)?;
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let proto = model
+        .to_onnx()
+        .map_err(|e| Error::Invalid(format!("ONNX export: {e}")))?;
+    let core = out.join("core.onnx");
+    fsutil::write_atomic(&core, &cbem_export::encode(&proto))?;
+    let weights = out.join("core.safetensors");
+    let tensors: HashMap<_, _> = named_vars(&vm)
+        .into_iter()
+        .map(|(k, v)| (k, v.as_tensor().clone()))
+        .collect();
+    save_tensors(&weights, &tensors)?;
+    let latest: Option<Latest> = std::fs::read_to_string(run.join(files::LATEST))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
+    let extra: serde_json::Value = std::fs::read_to_string(run.join("provenance.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(serde_json::Value::Null);
+    let provenance = serde_json::json!({
+        "run": run.display().to_string(),
+        "data": rc.data.display().to_string(),
+        "format": rc.format,
+        "steps": latest.as_ref().map(|l| l.step),
+        "train_secs": latest.as_ref().map(|l| l.train_secs),
+        "trainer": extra,
+        "exporter": format!("cbem {}", env!("CARGO_PKG_VERSION")),
+    });
+    let m = Manifest {
+        format: "cbem-model".into(),
+        format_version: FORMAT_VERSION,
+        name: name.to_string(),
+        core: FileEntry {
+            file: "core.onnx".into(),
+            sha256: sha256_file(&core)?,
+        },
+        cbem: None,
+        weights: Some(FileEntry {
+            file: "core.safetensors".into(),
+            sha256: sha256_file(&weights)?,
+        }),
+        input: INPUT_DESCRIPTION.into(),
+        disparity_range: DispRange {
+            min: -rc.model.dmax,
+            max: rc.model.dmax,
+        },
+        min_size: 32,
+        config: serde_json::to_value(&rc).map_err(|source| Error::Json {
+            path: run.join(files::CONFIG),
+            source,
+        })?,
+        provenance,
+    };
+    m.save(out)?;
+    Ok(m)
+}

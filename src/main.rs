@@ -1,0 +1,275 @@
+//! `cbem`: synthesise data, train the core model without ground truth, export it to ONNX.
+
+use anyhow::{bail, Context, Result};
+use cbem::config::{ModelConfig, TrainConfig};
+use cbem::data::dataset::{list_pairs, load_sample, Format};
+use cbem::data::synth::{domain as synth_domain, write_us3d};
+use cbem::metrics::{DispStats, EvalReport};
+use cbem::train::{RunConfig, TrainOptions};
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(
+    name = "cbem",
+    version,
+    about = "Unsupervised stereo for VHR satellite pairs: synthesise, train, export"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Generate VHR-like rectified pairs with exact ground truth, in US3D layout.
+    Synth {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Number of pairs.
+        #[arg(long, default_value_t = 16)]
+        pairs: usize,
+        /// Width and height of each pair.
+        #[arg(long, default_value_t = 256)]
+        size: usize,
+        /// Seed; the same seed gives the same pairs.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Scene domain: city-a (training default) or city-b (another sensor, sun and city).
+        #[arg(long, default_value = "city-a")]
+        domain: String,
+        /// Largest |disparity| in pixels.
+        #[arg(long)]
+        max_disp: Option<f32>,
+    },
+    /// Train the core model without ground truth.
+    Train {
+        /// Training data folder.
+        #[arg(long)]
+        data: PathBuf,
+        /// Layout of the data folder: us3d, whu or folder.
+        #[arg(long, default_value = "us3d")]
+        format: String,
+        /// Model and schedule preset: tiny, small or paper.
+        #[arg(long, default_value = "small")]
+        preset: String,
+        /// Run folder (config, checkpoints, log, curves, weights).
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue the run in --out from its newest checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Override the preset's number of steps.
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Override the steps per epoch (validation + checkpoint interval).
+        #[arg(long)]
+        epoch_steps: Option<usize>,
+        /// Override the crop size.
+        #[arg(long)]
+        crop: Option<usize>,
+        /// Override the batch size.
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Override the peak learning rate.
+        #[arg(long)]
+        lr: Option<f64>,
+        /// Override the seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override the disparity range [-dmax, dmax) (multiple of 8).
+        #[arg(long)]
+        dmax: Option<f32>,
+        /// Hide the progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Export a trained run to a model folder (core.onnx, weights, model.json).
+    Export {
+        /// Run folder written by `cbem train`.
+        #[arg(long)]
+        run: PathBuf,
+        /// Model folder to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Model name recorded in model.json (default: the preset).
+        #[arg(long)]
+        name: Option<String>,
+    },
+    /// Metrics of a constant-disparity prediction (a reference for a model's figures).
+    Baseline {
+        /// Data folder with ground truth.
+        #[arg(long)]
+        data: PathBuf,
+        /// Layout: us3d, whu or folder.
+        #[arg(long, default_value = "us3d")]
+        format: String,
+        /// The constant disparity predicted everywhere.
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+        value: f32,
+        /// Evaluated range [-dmax, dmax).
+        #[arg(long, default_value_t = 1e9)]
+        dmax: f32,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::Synth {
+            out,
+            pairs,
+            size,
+            seed,
+            domain,
+            max_disp,
+        } => {
+            let mut cfg = synth_domain(&domain).with_context(|| {
+                format!("unknown domain {domain:?} (expected city-a or city-b)")
+            })?;
+            cfg.size = size;
+            if let Some(m) = max_disp {
+                cfg.max_abs_disp = m;
+            }
+            if pairs == 0 || size < 32 {
+                bail!("need --pairs >= 1 and --size >= 32");
+            }
+            std::fs::create_dir_all(&out)
+                .with_context(|| format!("cannot create {}", out.display()))?;
+            let t = Instant::now();
+            let written = write_us3d(&out, &cfg, seed, pairs, "SYN")?;
+            println!(
+                "wrote {} pairs of {size}x{size} ({domain}) to {} in {:.1}s",
+                written.len(),
+                out.display(),
+                t.elapsed().as_secs_f64()
+            );
+        }
+        Cmd::Train {
+            data,
+            format,
+            preset,
+            out,
+            resume,
+            steps,
+            epoch_steps,
+            crop,
+            batch,
+            lr,
+            seed,
+            dmax,
+            quiet,
+        } => {
+            let mut rc = if resume && out.join(cbem::train::files::CONFIG).is_file() {
+                RunConfig::load(&out)?
+            } else {
+                let mut model = ModelConfig::preset(&preset)?;
+                if let Some(d) = dmax {
+                    model.dmax = d;
+                }
+                model.validate()?;
+                RunConfig {
+                    model,
+                    train: TrainConfig::preset(&preset)?,
+                    data: data.clone(),
+                    format: format.clone(),
+                }
+            };
+            let tc = &mut rc.train;
+            if let Some(v) = steps {
+                tc.steps = v;
+            }
+            if let Some(v) = epoch_steps {
+                tc.steps_per_epoch = v.max(1);
+            }
+            if let Some(v) = crop {
+                tc.crop = v;
+            }
+            if let Some(v) = batch {
+                tc.batch = v.max(1);
+            }
+            if let Some(v) = lr {
+                tc.lr = v;
+            }
+            if let Some(v) = seed {
+                tc.seed = v;
+            }
+            format.parse::<Format>()?;
+            std::fs::create_dir_all(&out)
+                .with_context(|| format!("cannot create {}", out.display()))?;
+            let argv: Vec<String> = std::env::args().collect();
+            let prov = serde_json::json!({"command": argv.join(" "), "threads": candle_core::utils::get_num_threads()});
+            cbem::fsutil::write_atomic(&out.join("provenance.json"), prov.to_string().as_bytes())?;
+            let t = Instant::now();
+            let w = cbem::train::train(
+                &rc,
+                &TrainOptions {
+                    out: out.clone(),
+                    resume,
+                    progress: !quiet,
+                },
+            )?;
+            println!(
+                "trained {} steps in {:.1}s; weights {}",
+                rc.train.steps,
+                t.elapsed().as_secs_f64(),
+                w.display()
+            );
+        }
+        Cmd::Export { run, out, name } => {
+            let rc = RunConfig::load(&run)?;
+            let name = name.unwrap_or(rc.model.preset.clone());
+            let m = cbem::exporter::export_run(&run, &out, &name)?;
+            println!(
+                "exported {} to {} (core.onnx sha256 {})",
+                m.name,
+                out.display(),
+                &m.core.sha256[..16]
+            );
+        }
+        Cmd::Baseline {
+            data,
+            format,
+            value,
+            dmax,
+            json,
+        } => {
+            let format: Format = format.parse()?;
+            let mut report = EvalReport::default();
+            for p in list_pairs(&data, format)? {
+                let s = load_sample(&p)?;
+                let gt = s
+                    .disp
+                    .with_context(|| format!("{}: no ground truth", p.name))?;
+                let pred = vec![value; gt.data.len()];
+                let mut st = DispStats::default();
+                st.accumulate(&pred, &gt.data, -dmax, dmax);
+                report.pooled.merge(&st);
+                report.per_image.push((p.name.clone(), st));
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!("constant disparity {value} on {}:", data.display());
+                print!("{}", report.table());
+            }
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let msg = format!("{e:#}").replace('\n', " ");
+            eprintln!("error: {msg}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,175 @@
+//! Layers with one definition for both backends: each struct runs its candle forward and emits the
+//! equivalent ONNX nodes, with initializers named by the layer's VarBuilder path.
+
+use crate::ops;
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+use cbem_export::{Attr, GraphBuilder};
+
+/// Result of an ONNX emission.
+pub type EmitResult = cbem_export::Result<String>;
+
+const KAIMING: Init = candle_nn::init::DEFAULT_KAIMING_NORMAL;
+
+/// A 2-D convolution with bias; "same" padding for odd kernels.
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    w: Tensor,
+    b: Tensor,
+    stride: usize,
+    pad: usize,
+    path: String,
+}
+
+/// Builds a [`Conv2d`] under the VarBuilder path `vb`.
+pub fn conv2d(vb: VarBuilder, cin: usize, cout: usize, k: usize, stride: usize) -> Result<Conv2d> {
+    let w = vb.get_with_hints((cout, cin, k, k), "weight", KAIMING)?;
+    let b = vb.get_with_hints(cout, "bias", Init::Const(0.0))?;
+    Ok(Conv2d {
+        w,
+        b,
+        stride,
+        pad: k / 2,
+        path: vb.prefix(),
+    })
+}
+
+impl Module for Conv2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = ops::conv2d(x, &self.w, self.stride, self.pad)?;
+        y.broadcast_add(&self.b.reshape((1, (), 1, 1))?)
+    }
+}
+
+impl Conv2d {
+    /// Emits an ONNX Conv node.
+    pub fn emit(&self, g: &mut GraphBuilder, x: &str) -> EmitResult {
+        let w = g.weight_tensor(&format!("{}.weight", self.path), &self.w)?;
+        let b = g.weight_tensor(&format!("{}.bias", self.path), &self.b)?;
+        let k = self.w.dim(2)? as i64;
+        let p = self.pad as i64;
+        let s = self.stride as i64;
+        Ok(g.node(
+            "Conv",
+            &[x, &w, &b],
+            vec![
+                Attr::Ints("kernel_shape", vec![k, k]),
+                Attr::Ints("pads", vec![p, p, p, p]),
+                Attr::Ints("strides", vec![s, s]),
+            ],
+        ))
+    }
+}
+
+/// A 3-D convolution with bias, stride 1, "same" padding (kernel 3 or 1).
+#[derive(Debug, Clone)]
+pub struct Conv3d {
+    w: Tensor,
+    b: Tensor,
+    pad: usize,
+    path: String,
+}
+
+/// Builds a [`Conv3d`] under the VarBuilder path `vb`.
+pub fn conv3d(vb: VarBuilder, cin: usize, cout: usize, k: usize) -> Result<Conv3d> {
+    let w = vb.get_with_hints((cout, cin, k, k, k), "weight", KAIMING)?;
+    let b = vb.get_with_hints(cout, "bias", Init::Const(0.0))?;
+    Ok(Conv3d {
+        w,
+        b,
+        pad: k / 2,
+        path: vb.prefix(),
+    })
+}
+
+impl Module for Conv3d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = ops::conv3d(x, &self.w, self.pad)?;
+        y.broadcast_add(&self.b.reshape((1, (), 1, 1, 1))?)
+    }
+}
+
+impl Conv3d {
+    /// Emits a native 5-D ONNX Conv node.
+    pub fn emit(&self, g: &mut GraphBuilder, x: &str) -> EmitResult {
+        let w = g.weight_tensor(&format!("{}.weight", self.path), &self.w)?;
+        let b = g.weight_tensor(&format!("{}.bias", self.path), &self.b)?;
+        let k = self.w.dim(2)? as i64;
+        let p = self.pad as i64;
+        Ok(g.node(
+            "Conv",
+            &[x, &w, &b],
+            vec![
+                Attr::Ints("kernel_shape", vec![k, k, k]),
+                Attr::Ints("pads", vec![p, p, p, p, p, p]),
+                Attr::Ints("strides", vec![1, 1, 1]),
+            ],
+        ))
+    }
+}
+
+/// Convolution followed by LeakyReLU: the model's basic block, 2-D or 3-D.
+#[derive(Debug, Clone)]
+pub struct Act<L> {
+    inner: L,
+    alpha: f32,
+}
+
+/// Wraps a layer with the model's LeakyReLU.
+pub fn act<L>(inner: L) -> Act<L> {
+    Act {
+        inner,
+        alpha: crate::config::ModelConfig::LEAKY,
+    }
+}
+
+impl<L: Module> Module for Act<L> {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        ops::leaky(&self.inner.forward(x)?, self.alpha)
+    }
+}
+
+/// Layers that can emit themselves into an ONNX graph.
+pub trait Emit {
+    /// Emits the layer applied to value `x`; returns the output value name.
+    fn emit(&self, g: &mut GraphBuilder, x: &str) -> EmitResult;
+}
+
+impl Emit for Conv2d {
+    fn emit(&self, g: &mut GraphBuilder, x: &str) -> EmitResult {
+        Conv2d::emit(self, g, x)
+    }
+}
+
+impl Emit for Conv3d {
+    fn emit(&self, g: &mut GraphBuilder, x: &str) -> EmitResult {
+        Conv3d::emit(self, g, x)
+    }
+}
+
+impl<L: Emit> Emit for Act<L> {
+    fn emit(&self, g: &mut GraphBuilder, x: &str) -> EmitResult {
+        let y = self.inner.emit(g, x)?;
+        Ok(g.leaky_relu(&y, self.alpha))
+    }
+}
+
+/// Nearest-neighbour x2 upsampling (exact in both backends for an integer factor).
+pub fn upsample2(x: &Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    x.upsample_nearest2d(2 * h, 2 * w)
+}
+
+/// ONNX emission of [`upsample2`].
+pub fn emit_upsample2(g: &mut GraphBuilder, x: &str) -> String {
+    let scales = g.const_f32(&[4], &[1.0, 1.0, 2.0, 2.0]);
+    g.node(
+        "Resize",
+        &[x, "", &scales],
+        vec![
+            Attr::Str("mode", "nearest".into()),
+            Attr::Str("coordinate_transformation_mode", "asymmetric".into()),
+            Attr::Str("nearest_mode", "floor".into()),
+        ],
+    )
+}
