@@ -74,7 +74,7 @@ python3 -m pip download --quiet --no-deps --only-binary=:all: --python-version 3
     --platform manylinux_2_28_x86_64 "onnxruntime==${ORT_VERSION}" -d "${TMP}" >"${TMP}/pip.log" 2>&1 ||
     fail "pip download of onnxruntime==${ORT_VERSION} failed (no network or no PyPI access?); see: $(tail -n 1 "${TMP}/pip.log")"
 
-WHEEL="$(ls "${TMP}"/onnxruntime-"${ORT_VERSION}"-*.whl 2>/dev/null | head -n 1)"
+WHEEL="$(ls "${TMP}"/onnxruntime-"${ORT_VERSION}"-*.whl 2>/dev/null | head -n 1 || true)"
 [ -n "${WHEEL}" ] || fail "pip reported success but no onnxruntime-${ORT_VERSION} wheel is in ${TMP}"
 
 # A wheel is a zip; Python's zipfile avoids depending on unzip being installed.

@@ -12,6 +12,8 @@ pub mod manifest;
 pub mod metrics;
 
 #[cfg(feature = "train")]
+pub mod bench;
+#[cfg(feature = "train")]
 pub mod config;
 #[cfg(feature = "train")]
 pub mod exporter;

@@ -99,6 +99,24 @@ enum Cmd {
         #[arg(long)]
         name: Option<String>,
     },
+    /// Time training steps and candle inference of the presets.
+    Bench {
+        /// Presets to time (comma-separated).
+        #[arg(long, default_value = "tiny")]
+        presets: String,
+        /// Training crop side.
+        #[arg(long, default_value_t = 128)]
+        crop: usize,
+        /// Training batch size.
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        /// Timed repetitions (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        iters: usize,
+        /// Also time candle inference at these sides (comma-separated, e.g. 512,1024).
+        #[arg(long)]
+        infer: Option<String>,
+    },
     /// Metrics of a constant-disparity prediction (a reference for a model's figures).
     Baseline {
         /// Data folder with ground truth.
@@ -231,6 +249,23 @@ fn run(cli: Cli) -> Result<()> {
                 out.display(),
                 &m.core.sha256[..16]
             );
+        }
+        Cmd::Bench { presets, crop, batch, iters, infer } => {
+            println!("threads: {}", candle_core::utils::get_num_threads());
+            for p in presets.split(',') {
+                let t = cbem::bench::train_step(p, crop, batch, iters)?;
+                println!(
+                    "train step {p:>6} crop {crop} batch {batch}: step {:.3}s (forward {:.3}s, backward {:.3}s, adam {:.3}s) medians of {iters}",
+                    t.step, t.forward, t.backward, t.optim
+                );
+                if let Some(sides) = &infer {
+                    for s in sides.split(',') {
+                        let side: usize = s.trim().parse().with_context(|| format!("bad side {s:?}"))?;
+                        let (secs, rss) = cbem::bench::inference(p, side, iters.min(3))?;
+                        println!("candle inference {p:>6} {side}x{side}: {secs:.3}s, peak RSS so far {:.0} MiB", rss.unwrap_or(f64::NAN));
+                    }
+                }
+            }
         }
         Cmd::Baseline {
             data,

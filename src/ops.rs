@@ -7,41 +7,83 @@
 use candle_core::{DType, Result, Tensor, D};
 use cbem_export::{Attr, GraphBuilder};
 
-/// 2-D convolution, NCHW, zero padding. The single entry point for every 2-D conv of the model,
-/// so a faster kernel can replace candle's without touching the layers.
-pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
-    x.conv2d(w, pad, stride, 1, 1)
+/// Taps of one spatial dimension: `k` views of the zero-padded `x` along `dim`, each `n_out` long
+/// with stride `stride`, so that tap `t` at output `i` reads input `t + stride * i`.
+fn taps(x: &Tensor, dim: usize, k: usize, stride: usize, n_out: usize) -> Result<Vec<Tensor>> {
+    (0..k)
+        .map(|t| {
+            if stride == 1 {
+                return x.narrow(dim, t, n_out);
+            }
+            // rows t, t+s, ...: take s*n_out rows, fold them as [n_out, s] and keep the first
+            let need = stride * n_out;
+            let avail = x.dim(dim)? - t;
+            let v = if avail >= need {
+                x.narrow(dim, t, need)?
+            } else {
+                x.narrow(dim, t, avail)?.pad_with_zeros(dim, 0, need - avail)?
+            };
+            let mut shape = v.dims().to_vec();
+            shape[dim] = n_out;
+            shape.insert(dim + 1, stride);
+            v.reshape(shape)?.narrow(dim + 1, 0, 1)?.squeeze(dim + 1)
+        })
+        .collect()
 }
 
-/// 3-D convolution with a 3x3x3 (or 1x1x1) kernel, stride 1, NCDHW, zero padding `pad` in all
-/// three dimensions. Built exactly from one conv2d: the kd depth-shifted slices of the input are
-/// stacked into channels (SPEC §8).
+/// 2-D convolution, NCHW, zero padding, as im2col (tap views stacked into channels) followed by
+/// one batched GEMM. candle's own conv2d and, above all, its backward (a naive transposed conv)
+/// are many times slower on the model's small-channel layers; every op used here has a fast
+/// backward. The single entry point for every 2-D conv of the model.
+pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
+    let (b, c, h, wd) = x.dims4()?;
+    let (o, ci, kh, kw) = w.dims4()?;
+    if ci != c {
+        candle_core::bail!("conv2d: input has {c} channels, kernel expects {ci}")
+    }
+    let ho = (h + 2 * pad - kh) / stride + 1;
+    let wo = (wd + 2 * pad - kw) / stride + 1;
+    let cols = if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
+        x.reshape((b, c, h * wd))?
+    } else {
+        let xp = if pad > 0 { x.pad_with_zeros(2, pad, pad)?.pad_with_zeros(3, pad, pad)? } else { x.clone() };
+        let mut all = Vec::with_capacity(kh * kw);
+        for row in taps(&xp, 2, kh, stride, ho)? {
+            all.extend(taps(&row, 3, kw, stride, wo)?);
+        }
+        Tensor::stack(&all, 2)?.reshape((b, c * kh * kw, ho * wo))?
+    };
+    let w2 = w.reshape((o, c * kh * kw))?;
+    w2.broadcast_matmul(&cols)?.reshape((b, o, ho, wo))
+}
+
+/// 3-D convolution, stride 1, NCDHW, zero padding `pad` in all three dimensions, as im2col over
+/// the kd*kh*kw taps followed by one batched GEMM (candle 0.11 has no conv3d; SPEC §8).
 pub fn conv3d(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
     let (b, c, d, h, wd) = x.dims5()?;
     let (o, ci, kd, kh, kw) = w.dims5()?;
     if ci != c {
         candle_core::bail!("conv3d: input has {c} channels, kernel expects {ci}")
     }
-    let xp = if pad > 0 {
-        x.pad_with_zeros(2, pad, pad)?
+    let (dout, ho, wo) = (d + 2 * pad + 1 - kd, h + 2 * pad + 1 - kh, wd + 2 * pad + 1 - kw);
+    let cols = if kd * kh * kw == 1 && pad == 0 {
+        x.reshape((b, c, d * h * wd))?
     } else {
-        x.clone()
+        let xp = if pad > 0 {
+            x.pad_with_zeros(2, pad, pad)?.pad_with_zeros(3, pad, pad)?.pad_with_zeros(4, pad, pad)?
+        } else {
+            x.clone()
+        };
+        let mut all = Vec::with_capacity(kd * kh * kw);
+        for zt in taps(&xp, 2, kd, 1, dout)? {
+            for yt in taps(&zt, 3, kh, 1, ho)? {
+                all.extend(taps(&yt, 4, kw, 1, wo)?);
+            }
+        }
+        Tensor::stack(&all, 2)?.reshape((b, c * kd * kh * kw, dout * ho * wo))?
     };
-    let dout = d + 2 * pad + 1 - kd;
-    // [B, C, kd, Dout, H, W] -> [B, Dout, C, kd, H, W] -> [B*Dout, C*kd, H, W]
-    let taps: Vec<Tensor> = (0..kd)
-        .map(|k| xp.narrow(2, k, dout))
-        .collect::<Result<_>>()?;
-    let stacked = Tensor::stack(&taps, 2)?
-        .permute((0, 3, 1, 2, 4, 5))?
-        .contiguous()?
-        .reshape((b * dout, c * kd, h, wd))?;
-    let w2 = w.reshape((o, ci * kd, kh, kw))?;
-    let y = stacked.conv2d(&w2, pad, 1, 1, 1)?;
-    let (_, _, ho, wo) = y.dims4()?;
-    y.reshape((b, dout, o, ho, wo))?
-        .permute((0, 2, 1, 3, 4))?
-        .contiguous()
+    let w2 = w.reshape((o, c * kd * kh * kw))?;
+    w2.broadcast_matmul(&cols)?.reshape((b, o, dout, ho, wo))
 }
 
 /// LeakyReLU with the model's slope.
@@ -369,6 +411,47 @@ mod tests {
             .fold(0f32, f32::max);
         // f32 sums of 81 products of unit normals: 1e-4 absolute is ~1e-6 relative.
         assert!(max < 1e-4, "max abs diff {max}");
+    }
+
+    #[test]
+    fn conv2d_matches_candle_for_strides_and_odd_sizes() {
+        let dev = Device::Cpu;
+        for (stride, pad, k, h, w) in [(1usize, 1usize, 3usize, 13usize, 17usize), (2, 1, 3, 13, 17), (2, 1, 3, 16, 12), (1, 0, 1, 5, 7)] {
+            let x = Tensor::randn(0f32, 1., (2, 5, h, w), &dev).unwrap();
+            let wt = Tensor::randn(0f32, 1., (4, 5, k, k), &dev).unwrap();
+            let want = x.conv2d(&wt, pad, stride, 1, 1).unwrap();
+            let got = conv2d(&x, &wt, stride, pad).unwrap();
+            assert_eq!(got.dims(), want.dims());
+            let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            // sums of 45 unit-normal products: 1e-4 absolute is ~1e-6 relative
+            assert!(diff < 1e-4, "stride {stride} k {k}: {diff}");
+        }
+    }
+
+    #[test]
+    fn conv2d_gradients_match_finite_differences() {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0f64, 1., (1, 2, 5, 6), &dev).unwrap()).unwrap();
+        let w = Var::from_tensor(&Tensor::randn(0f64, 1., (3, 2, 3, 3), &dev).unwrap()).unwrap();
+        let target = Tensor::randn(0f64, 1., (1, 3, 3, 3), &dev).unwrap();
+        let f = |x: &Tensor, w: &Tensor| conv2d(x, w, 2, 1).unwrap().mul(&target).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+        let y = conv2d(x.as_tensor(), w.as_tensor(), 2, 1).unwrap().mul(&target).unwrap().sum_all().unwrap();
+        let g = y.backward().unwrap();
+        for (var, other_is_x) in [(&x, false), (&w, true)] {
+            let grad: Vec<f64> = g.get(var).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            for i in [0usize, 7, base.len() - 1] {
+                let eps = 1e-6;
+                let bump = |e: f64| {
+                    let mut v = base.clone();
+                    v[i] += e;
+                    let t = Tensor::from_vec(v, var.shape(), &dev).unwrap();
+                    if other_is_x { f(x.as_tensor(), &t) } else { f(&t, w.as_tensor()) }
+                };
+                let fd = (bump(eps) - bump(-eps)) / (2.0 * eps);
+                assert!((fd - grad[i]).abs() < 1e-6 * (1.0 + fd.abs()), "fd {fd} vs {}", grad[i]);
+            }
+        }
     }
 
     #[test]

@@ -6,7 +6,9 @@
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
-use cbem_kernels::{conv2d, conv3d, conv_transpose2d, Conv2dParams, Conv3dParams, ConvTranspose2dParams};
+use cbem_kernels::{
+    conv2d, conv3d, conv_transpose2d, Conv2dParams, Conv3dParams, ConvTranspose2dParams,
+};
 use std::time::Instant;
 
 fn median_ms(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
@@ -37,11 +39,17 @@ fn candle_conv3d(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
     let (n, c, d, h, wd) = x.dims5()?;
     let (co, _, kd, kh, kw) = w.dims5()?;
     let xp = x.pad_with_zeros(2, pad, pad)?;
-    let taps = (0..kd).map(|z| xp.narrow(2, z, d)).collect::<Result<Vec<_>>>()?;
-    let st = Tensor::cat(&taps, 1)?.permute((0, 2, 1, 3, 4))?.reshape((n * d, kd * c, h, wd))?;
+    let taps = (0..kd)
+        .map(|z| xp.narrow(2, z, d))
+        .collect::<Result<Vec<_>>>()?;
+    let st = Tensor::cat(&taps, 1)?
+        .permute((0, 2, 1, 3, 4))?
+        .reshape((n * d, kd * c, h, wd))?;
     let w2 = w.permute((0, 2, 1, 3, 4))?.reshape((co, kd * c, kh, kw))?;
     let y = st.conv2d(&w2, pad, 1, 1, 1)?;
-    y.reshape((n, d, co, h, wd))?.permute((0, 2, 1, 3, 4))?.contiguous()
+    y.reshape((n, d, co, h, wd))?
+        .permute((0, 2, 1, 3, 4))?
+        .contiguous()
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -68,14 +76,26 @@ impl TrainStep {
         for i in 0..4 {
             let cin = if i == 0 { 3 } else { 32 };
             let scale = (1.0 / (cin * 9) as f64).sqrt();
-            ws.push(Var::from_tensor(&(Tensor::randn(0f32, 1., (32, cin, 3, 3), &dev)? * scale)?)?);
+            ws.push(Var::from_tensor(
+                &(Tensor::randn(0f32, 1., (32, cin, 3, 3), &dev)? * scale)?,
+            )?);
             bs.push(Var::zeros(32, DType::F32, &dev)?);
         }
-        let params = ParamsAdamW { lr: 1e-3, ..Default::default() };
+        let params = ParamsAdamW {
+            lr: 1e-3,
+            ..Default::default()
+        };
         let opt = AdamW::new(ws.iter().chain(&bs).cloned().collect(), params)?;
         let x = Tensor::randn(0f32, 1., (2, 3, 256, 256), &dev)?;
         let t = Tensor::randn(0f32, 1., (2, 32, 256, 256), &dev)?;
-        Ok(Self { ws, bs, opt, x, t, which })
+        Ok(Self {
+            ws,
+            bs,
+            opt,
+            x,
+            t,
+            which,
+        })
     }
 
     fn step(&mut self) -> Result<f32> {
@@ -84,7 +104,9 @@ impl TrainStep {
             let (w, b) = (self.ws[i].as_tensor(), self.bs[i].as_tensor());
             y = match self.which {
                 Impl::Ours => conv2d(&y, w, Some(b), Conv2dParams::new(1, 1))?,
-                Impl::Candle => y.conv2d(w, 1, 1, 1, 1)?.broadcast_add(&b.reshape((1, 32, 1, 1))?)?,
+                Impl::Candle => y
+                    .conv2d(w, 1, 1, 1, 1)?
+                    .broadcast_add(&b.reshape((1, 32, 1, 1))?)?,
             };
             if i < 3 {
                 y = y.relu()?;
@@ -105,7 +127,10 @@ struct Row {
 
 fn main() -> Result<()> {
     let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with("--"));
-    let runs: usize = std::env::var("BENCH_RUNS").ok().and_then(|s| s.parse().ok()).unwrap_or(5);
+    let runs: usize = std::env::var("BENCH_RUNS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(5);
     let on = |n: &str| filter.as_ref().is_none_or(|f| n.contains(f.as_str()));
     let dev = Device::Cpu;
     println!(
@@ -149,7 +174,9 @@ fn main() -> Result<()> {
             "conv2d-fwd+bwd" => median_ms(n, || fwd_bwd(which, &x2, &w2, false)),
             "conv_transpose2d" => median_ms(n, || {
                 match which {
-                    Impl::Ours => conv_transpose2d(&x2, &w2, None, ConvTranspose2dParams::new(1, 1, 0))?,
+                    Impl::Ours => {
+                        conv_transpose2d(&x2, &w2, None, ConvTranspose2dParams::new(1, 1, 0))?
+                    }
                     Impl::Candle => x2.conv_transpose2d(&w2, 1, 0, 1, 1)?,
                 };
                 Ok(())
@@ -184,13 +211,21 @@ fn main() -> Result<()> {
     ]
     .into_iter()
     .filter(|(n, _)| on(n))
-    .map(|(name, gflop)| Row { name, gflop, ours: f64::NAN, candle: f64::NAN })
+    .map(|(name, gflop)| Row {
+        name,
+        gflop,
+        ours: f64::NAN,
+        candle: f64::NAN,
+    })
     .collect();
 
     for r in rows.iter_mut() {
         r.ours = run_case(r.name, Impl::Ours)?;
         if r.name == "conv3d-fwd+bwd" {
-            println!("peak RSS (VmHWM) after our conv3d fwd+bwd: {:.0} MB", vm_hwm_mb());
+            println!(
+                "peak RSS (VmHWM) after our conv3d fwd+bwd: {:.0} MB",
+                vm_hwm_mb()
+            );
         }
     }
     // Cross-check before timing candle: the stacked-conv2d stand-in must agree with ours.

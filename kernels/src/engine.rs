@@ -2,10 +2,10 @@
 //! the `gemm` crate. Everything is expressed as a 3-D convolution on NCDHW data; 2-D callers
 //! use a depth of 1.
 
-use crate::micro::{self, Mat};
+use crate::micro::{self, BLayout, Mat, NR};
 use gemm::{gemm, Parallelism};
-use std::any::TypeId;
 use rayon::prelude::*;
+use std::any::TypeId;
 use std::sync::OnceLock;
 
 /// Scalar types the kernels run on (f32 for speed, f64 for finite-difference checks).
@@ -122,7 +122,12 @@ impl<T> SyncPtr<T> {
 /// Output positions `o` along one axis whose input tap `o*s + k - p` lies in `[0, i)`.
 fn valid_range(o: usize, s: usize, k: usize, p: usize, i: usize) -> (usize, usize) {
     let lo = if p > k { (p - k).div_ceil(s) } else { 0 }.min(o);
-    let hi = if i + p > k { (i + p - k).div_ceil(s) } else { 0 }.min(o);
+    let hi = if i + p > k {
+        (i + p - k).div_ceil(s)
+    } else {
+        0
+    }
+    .min(o);
     (lo, hi.max(lo))
 }
 
@@ -167,16 +172,14 @@ fn im2col<T: Elem>(g: &Geom, x: &[T], nch: usize, t: Tile, col: &mut [T]) {
                     let (lo, hi) = valid_range(ow, sw, kx, pw, iw);
                     for r in t.r0..t.r1 {
                         let d = &mut dst[(r - t.r0) * ow..][..ow];
-                        let (iz, iy) = match (
-                            tap(r / oh, sd, kz, pd, id),
-                            tap(r % oh, sh, ky, ph, ih),
-                        ) {
-                            (Some(a), Some(b)) => (a, b),
-                            _ => {
-                                d.fill(T::ZERO);
-                                continue;
-                            }
-                        };
+                        let (iz, iy) =
+                            match (tap(r / oh, sd, kz, pd, id), tap(r % oh, sh, ky, ph, ih)) {
+                                (Some(a), Some(b)) => (a, b),
+                                _ => {
+                                    d.fill(T::ZERO);
+                                    continue;
+                                }
+                            };
                         let src = &xc[iz * plane + iy * iw..][..iw];
                         d[..lo].fill(T::ZERO);
                         d[hi..].fill(T::ZERO);
@@ -187,6 +190,69 @@ fn im2col<T: Elem>(g: &Geom, x: &[T], nch: usize, t: Tile, col: &mut [T]) {
                             } else {
                                 for (j, v) in d[lo..hi].iter_mut().enumerate() {
                                     *v = src[s0 + j * sw];
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// [`im2col`] written as column panels `[panel][row][NR]` for the AVX-512 kernel (`col`
+/// holds `ceil(cols / NR) * rows * NR` elements; the tail of the last panel is left as is
+/// because the kernel masks it).
+fn im2col_panels<T: Elem>(g: &Geom, x: &[T], nch: usize, t: Tile, col: &mut [T]) {
+    let [id, ih, iw] = g.i;
+    let [_, oh, ow] = g.o;
+    let [kd, kh, kw] = g.k;
+    let [sd, sh, sw] = g.s;
+    let [pd, ph, pw] = g.p;
+    let pt = t.cols(ow);
+    let krows = nch * kd * kh * kw;
+    let plane = ih * iw;
+    let vol = id * plane;
+    for (pb, panel) in col.chunks_mut(krows * NR).take(pt.div_ceil(NR)).enumerate() {
+        let p0 = pb * NR;
+        let p1 = (p0 + NR).min(pt);
+        let mut rows = panel.chunks_mut(NR);
+        for c in 0..nch {
+            let xc = &x[c * vol..][..vol];
+            for kz in 0..kd {
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        let dst = rows.next().expect("panel rows");
+                        let (lo, hi) = valid_range(ow, sw, kx, pw, iw);
+                        let mut p = p0;
+                        while p < p1 {
+                            let r = t.r0 + p / ow;
+                            let ox0 = p % ow;
+                            let len = (ow - ox0).min(p1 - p);
+                            let seg = &mut dst[p - p0..][..len];
+                            p += len;
+                            let (iz, iy) =
+                                match (tap(r / oh, sd, kz, pd, id), tap(r % oh, sh, ky, ph, ih)) {
+                                    (Some(a), Some(b)) => (a, b),
+                                    _ => {
+                                        seg.fill(T::ZERO);
+                                        continue;
+                                    }
+                                };
+                            let src = &xc[iz * plane + iy * iw..][..iw];
+                            // Valid part of this segment, in segment coordinates.
+                            let a = lo.clamp(ox0, ox0 + len) - ox0;
+                            let b = hi.clamp(ox0, ox0 + len) - ox0;
+                            seg[..a].fill(T::ZERO);
+                            seg[b.max(a)..].fill(T::ZERO);
+                            if a < b {
+                                let s0 = (ox0 + a) * sw + kx - pw;
+                                if sw == 1 {
+                                    seg[a..b].copy_from_slice(&src[s0..s0 + b - a]);
+                                } else {
+                                    for (j, v) in seg[a..b].iter_mut().enumerate() {
+                                        *v = src[s0 + j * sw];
+                                    }
                                 }
                             }
                         }
@@ -220,13 +286,11 @@ fn col2im<T: Elem>(g: &Geom, x: &mut [T], nch: usize, t: Tile, col: &[T]) {
                         continue;
                     }
                     for r in t.r0..t.r1 {
-                        let (iz, iy) = match (
-                            tap(r / oh, sd, kz, pd, id),
-                            tap(r % oh, sh, ky, ph, ih),
-                        ) {
-                            (Some(a), Some(b)) => (a, b),
-                            _ => continue,
-                        };
+                        let (iz, iy) =
+                            match (tap(r / oh, sd, kz, pd, id), tap(r % oh, sh, ky, ph, ih)) {
+                                (Some(a), Some(b)) => (a, b),
+                                _ => continue,
+                            };
                         let s = &srcm[(r - t.r0) * ow..][..ow];
                         let d = &mut xc[iz * plane + iy * iw..][..iw];
                         let d0 = lo * sw + kx - pw;
@@ -272,9 +336,14 @@ pub(crate) fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: Option<&[T]>) -> 
                 r1: ((ti + 1) * rpt).min(rows),
             };
             let pt = t.cols(ow);
-            col.resize(kc * pt, T::ZERO);
             let xs = &x[(n * g.cin + gi * cin_g) * isz..][..cin_g * isz];
-            im2col(g, xs, cin_g, t, col);
+            if packs.is_some() {
+                col.resize(kc * pt.div_ceil(NR) * NR, T::ZERO);
+                im2col_panels(g, xs, cin_g, t, col);
+            } else {
+                col.resize(kc * pt, T::ZERO);
+                im2col(g, xs, cin_g, t, col);
+            }
             let c0 = gi * cout_g;
             // SAFETY: item (n, gi, ti) alone writes rows c0..c0+cout_g, columns of tile ti.
             unsafe {
@@ -285,9 +354,21 @@ pub(crate) fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: Option<&[T]>) -> 
                     }
                 }
                 if let Some(packs) = &packs {
-                    let c = Mat { ptr: dst.cast::<f32>(), ld: osz };
+                    let c = Mat {
+                        ptr: dst.cast::<f32>(),
+                        ld: osz,
+                    };
                     let bp = col.as_ptr().cast::<f32>();
-                    micro::gemm_packed(&packs[gi], cout_g, kc, bp, pt, &c, pt, b.is_some());
+                    micro::gemm_packed(
+                        &packs[gi],
+                        cout_g,
+                        kc,
+                        bp,
+                        BLayout::Panels,
+                        &c,
+                        pt,
+                        b.is_some(),
+                    );
                     return;
                 }
                 gemm(
@@ -323,7 +404,9 @@ pub(crate) fn conv_bwd_data<T: Elem>(g: &Geom, dy: &[T], w: &[T], b: Option<&[T]
     let (isz, osz, kc, kvol) = (g.isz(), g.osz(), g.kc(), g.kvol());
     let (cin_g, cout_g, ow) = (g.cin_g(), g.cout_g(), g.o[2]);
     let mut dx = vec![T::ZERO; g.n * g.cin * isz];
-    let want = (2 * num_threads()).div_ceil(g.n * g.groups).clamp(1, cin_g.max(1));
+    let want = (2 * num_threads())
+        .div_ceil(g.n * g.groups)
+        .clamp(1, cin_g.max(1));
     let chunk = cin_g.div_ceil(want).max(1);
     let nchunks = cin_g.div_ceil(chunk);
     let rows = g.rows();
@@ -363,8 +446,20 @@ pub(crate) fn conv_bwd_data<T: Elem>(g: &Geom, dy: &[T], w: &[T], b: Option<&[T]
                 // SAFETY: all pointers stay within w, dy and col for the given strides.
                 unsafe {
                     if let Some(pa) = &pack {
-                        let c = Mat { ptr: col.as_mut_ptr().cast::<f32>(), ld: pt };
-                        micro::gemm_packed(pa, mrows, cout_g, dyp.cast::<f32>(), osz, &c, pt, false);
+                        let c = Mat {
+                            ptr: col.as_mut_ptr().cast::<f32>(),
+                            ld: pt,
+                        };
+                        micro::gemm_packed(
+                            pa,
+                            mrows,
+                            cout_g,
+                            dyp.cast::<f32>(),
+                            BLayout::Rows(osz),
+                            &c,
+                            pt,
+                            false,
+                        );
                         col2im(g, dxs, clen, t, &col[..mrows * pt]);
                         continue;
                     }
@@ -400,6 +495,14 @@ pub(crate) fn conv_bwd_data<T: Elem>(g: &Geom, dy: &[T], w: &[T], b: Option<&[T]
 /// Work is cut into a fixed number of parts, each with its own accumulator, summed in order:
 /// the result does not depend on thread scheduling.
 pub(crate) fn conv_bwd_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
+    if let (Some(xf), Some(dyf)) = (fast_f32(x), fast_f32(dy)) {
+        let dw = conv_bwd_weight_f32(g, xf, dyf);
+        // SAFETY: T is f32 (fast_f32 succeeded); same layout and length.
+        let mut dw = std::mem::ManuallyDrop::new(dw);
+        return unsafe {
+            Vec::from_raw_parts(dw.as_mut_ptr().cast::<T>(), dw.len(), dw.capacity())
+        };
+    }
     let (isz, osz, kc) = (g.isz(), g.osz(), g.kc());
     let (cin_g, cout_g, ow) = (g.cin_g(), g.cout_g(), g.o[2]);
     let wsize = g.cout * kc;
@@ -490,4 +593,156 @@ pub(crate) fn bias_grad<T: Elem>(n: usize, c: usize, sp: usize, dy: &[T]) -> Vec
             acc
         })
         .collect()
+}
+
+/// Splits `items` into a fixed number of contiguous parts, runs `f` on each with its own
+/// accumulator of `len` zeros and sums the accumulators in part order (deterministic).
+fn sum_parts<T: Elem>(
+    items: usize,
+    len: usize,
+    f: impl Fn(std::ops::Range<usize>, &mut [T]) + Sync,
+) -> Vec<T> {
+    let nparts = items.min(4 * num_threads()).max(1);
+    let parts: Vec<Vec<T>> = (0..nparts)
+        .into_par_iter()
+        .map(|part| {
+            let mut acc = vec![T::ZERO; len];
+            f(
+                (part * items / nparts)..((part + 1) * items / nparts),
+                &mut acc,
+            );
+            acc
+        })
+        .collect();
+    let mut it = parts.into_iter();
+    let mut acc = it.next().unwrap_or_else(|| vec![T::ZERO; len]);
+    for p in it {
+        for (a, b) in acc.iter_mut().zip(&p) {
+            *a += *b;
+        }
+    }
+    acc
+}
+
+/// Channels-last copy of each (image, group): `[n][group][space][cin_g]`, so that one kernel
+/// tap of one pixel is a contiguous run of `cin_g` values.
+fn channels_last(g: &Geom, x: &[f32]) -> Vec<f32> {
+    let (isz, cin_g) = (g.isz(), g.cin_g());
+    let mut out = vec![0.0f32; x.len()];
+    const SB: usize = 64;
+    // Blocks of SB pixels keep the cin_g source lines of a block in L1.
+    out.par_chunks_mut(cin_g * SB)
+        .enumerate()
+        .for_each(|(bi, dst)| {
+            for (j, run) in dst.chunks_mut(cin_g).enumerate() {
+                let flat = bi * SB + j; // (image, group) * isz + pixel
+                let (ng, sp) = (flat / isz, flat % isz);
+                let src = &x[ng * cin_g * isz + sp..];
+                for (c, v) in run.iter_mut().enumerate() {
+                    *v = src[c * isz];
+                }
+            }
+        });
+    out
+}
+
+/// AVX-512 weight gradient: `dw'[co][tap][ci] += dy_tile * colT`, where `colT` holds, per
+/// pixel, all taps of the channels-last input as panels of `NR` columns; permuted back to
+/// `[co][ci][tap]` at the end.
+fn conv_bwd_weight_f32(g: &Geom, x: &[f32], dy: &[f32]) -> Vec<f32> {
+    let (isz, osz, kc, kvol) = (g.isz(), g.osz(), g.kc(), g.kvol());
+    let (cin_g, cout_g) = (g.cin_g(), g.cout_g());
+    let [id, ih, iw] = g.i;
+    let [_, oh, ow] = g.o;
+    let [kd, kh, kw] = g.k;
+    let [sd, sh, sw] = g.s;
+    let [pd, ph, pw] = g.p;
+    let xcl = channels_last(g, x);
+    let rows = g.rows();
+    let rpt = g.rows_per_tile(kc, 4);
+    let ntiles = rows.div_ceil(rpt);
+    let items = g.n * g.groups * ntiles;
+    let nkb = kc.div_ceil(NR);
+    let dwp = sum_parts::<f32>(items, g.cout * kc, |range, dw| {
+        let mut colt: Vec<f32> = Vec::new();
+        for it in range {
+            let ti = it % ntiles;
+            let gi = (it / ntiles) % g.groups;
+            let n = it / ntiles / g.groups;
+            let t = Tile {
+                r0: ti * rpt,
+                r1: ((ti + 1) * rpt).min(rows),
+            };
+            let pt = t.cols(ow);
+            colt.resize(nkb * pt * NR, 0.0);
+            let xg = &xcl[(n * g.groups + gi) * isz * cin_g..][..isz * cin_g];
+            for p in 0..pt {
+                let r = t.r0 + p / ow;
+                let ox = p % ow;
+                let (oz, oy) = (r / oh, r % oh);
+                let mut k = 0;
+                for kz in 0..kd {
+                    let iz = tap(oz, sd, kz, pd, id);
+                    for ky in 0..kh {
+                        let iy = tap(oy, sh, ky, ph, ih);
+                        for kx in 0..kw {
+                            let ix = tap(ox, sw, kx, pw, iw);
+                            let src = match (iz, iy, ix) {
+                                (Some(a), Some(b), Some(c)) => {
+                                    Some(&xg[((a * ih + b) * iw + c) * cin_g..][..cin_g])
+                                }
+                                _ => None,
+                            };
+                            let mut done = 0;
+                            while done < cin_g {
+                                let (kb, j) = ((k + done) / NR, (k + done) % NR);
+                                let len = (NR - j).min(cin_g - done);
+                                let d = &mut colt[(kb * pt + p) * NR + j..][..len];
+                                match src {
+                                    Some(s) => d.copy_from_slice(&s[done..done + len]),
+                                    None => d.fill(0.0),
+                                }
+                                done += len;
+                            }
+                            k += cin_g;
+                        }
+                    }
+                }
+            }
+            let pa = micro::pack_a(
+                &dy[(n * g.cout + gi * cout_g) * osz + t.r0 * ow..],
+                cout_g,
+                pt,
+                osz,
+                1,
+            );
+            let c = Mat {
+                ptr: dw[gi * cout_g * kc..].as_mut_ptr(),
+                ld: kc,
+            };
+            // SAFETY: fast path enabled; colt holds nkb panels of pt x NR; dw holds cout_g x kc.
+            unsafe {
+                micro::gemm_packed(
+                    &pa,
+                    cout_g,
+                    pt,
+                    colt.as_ptr(),
+                    BLayout::Panels,
+                    &c,
+                    kc,
+                    true,
+                )
+            };
+        }
+    });
+    // [co][tap][ci] -> [co][ci][tap]
+    let mut dw = vec![0.0f32; dwp.len()];
+    for co in 0..g.cout {
+        for tp in 0..kvol {
+            for ci in 0..cin_g {
+                dw[(co * cin_g + ci) * kvol + tp] = dwp[(co * kvol + tp) * cin_g + ci];
+            }
+        }
+    }
+    dw
 }

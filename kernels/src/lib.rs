@@ -27,14 +27,22 @@ pub struct Conv2dParams {
 
 impl Default for Conv2dParams {
     fn default() -> Self {
-        Self { stride: [1; 2], padding: [0; 2], groups: 1 }
+        Self {
+            stride: [1; 2],
+            padding: [0; 2],
+            groups: 1,
+        }
     }
 }
 
 impl Conv2dParams {
     /// Same stride and padding on both axes, one group.
     pub fn new(stride: usize, padding: usize) -> Self {
-        Self { stride: [stride; 2], padding: [padding; 2], groups: 1 }
+        Self {
+            stride: [stride; 2],
+            padding: [padding; 2],
+            groups: 1,
+        }
     }
     /// These parameters with `groups` channel groups.
     pub fn with_groups(self, groups: usize) -> Self {
@@ -55,14 +63,22 @@ pub struct Conv3dParams {
 
 impl Default for Conv3dParams {
     fn default() -> Self {
-        Self { stride: [1; 3], padding: [0; 3], groups: 1 }
+        Self {
+            stride: [1; 3],
+            padding: [0; 3],
+            groups: 1,
+        }
     }
 }
 
 impl Conv3dParams {
     /// Same stride and padding on all axes, one group.
     pub fn new(stride: usize, padding: usize) -> Self {
-        Self { stride: [stride; 3], padding: [padding; 3], groups: 1 }
+        Self {
+            stride: [stride; 3],
+            padding: [padding; 3],
+            groups: 1,
+        }
     }
     /// These parameters with `groups` channel groups.
     pub fn with_groups(self, groups: usize) -> Self {
@@ -85,7 +101,12 @@ pub struct ConvTranspose2dParams {
 
 impl Default for ConvTranspose2dParams {
     fn default() -> Self {
-        Self { stride: [1; 2], padding: [0; 2], output_padding: [0; 2], groups: 1 }
+        Self {
+            stride: [1; 2],
+            padding: [0; 2],
+            output_padding: [0; 2],
+            groups: 1,
+        }
     }
 }
 
@@ -116,7 +137,12 @@ pub struct ConvTranspose3dParams {
 
 impl Default for ConvTranspose3dParams {
     fn default() -> Self {
-        Self { stride: [1; 3], padding: [0; 3], output_padding: [0; 3], groups: 1 }
+        Self {
+            stride: [1; 3],
+            padding: [0; 3],
+            output_padding: [0; 3],
+            groups: 1,
+        }
     }
 }
 
@@ -138,7 +164,10 @@ impl ConvTranspose3dParams {
 
 fn check_rank(t: &Tensor, rank: usize, what: &str) -> Result<()> {
     if t.rank() != rank {
-        bail!("cbem-kernels: {what} must have rank {rank}, got shape {:?}", t.shape())
+        bail!(
+            "cbem-kernels: {what} must have rank {rank}, got shape {:?}",
+            t.shape()
+        )
     }
     Ok(())
 }
@@ -177,7 +206,12 @@ fn candle_conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) ->
 pub fn conv3d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: Conv3dParams) -> Result<Tensor> {
     check_rank(x, 5, "conv3d input")?;
     check_rank(w, 5, "conv3d weight")?;
-    let cfg = ConvCfg { s: p.stride, p: p.padding, groups: p.groups, rank: 5 };
+    let cfg = ConvCfg {
+        s: p.stride,
+        p: p.padding,
+        groups: p.groups,
+        rank: 5,
+    };
     ops::fwd_t(cfg, x, w, b)
 }
 
@@ -237,7 +271,12 @@ pub fn conv_transpose3d(
     for a in 0..3 {
         out[a] = transposed_size(i[a], k[a], p.stride[a], p.padding[a], p.output_padding[a])?;
     }
-    let cfg = ConvCfg { s: p.stride, p: p.padding, groups: p.groups, rank: 5 };
+    let cfg = ConvCfg {
+        s: p.stride,
+        p: p.padding,
+        groups: p.groups,
+        rank: 5,
+    };
     ops::data_t(cfg, out, x, w, b)
 }
 
@@ -248,4 +287,44 @@ pub fn conv_flops(x_dims: &[usize], w_dims: &[usize], y_dims: &[usize]) -> f64 {
     let per_out: f64 = w_dims[1..].iter().product::<usize>() as f64;
     let outs: f64 = y_dims[1..].iter().product::<usize>() as f64;
     2.0 * n * outs * per_out
+}
+
+/// Throughput probes for tuning (not a stable API).
+#[doc(hidden)]
+pub mod probe {
+    use std::time::Instant;
+
+    /// Single-thread GFLOP/s of the AVX-512 kernel for `C[m x n] = A[m x k] B[k x n]`, or
+    /// `None` where it is unavailable.
+    pub fn micro_gflops(m: usize, n: usize, k: usize) -> Option<f64> {
+        if !crate::micro::enabled() {
+            return None;
+        }
+        let a = vec![0.5f32; m * k];
+        let b = vec![0.25f32; k * n];
+        let mut c = vec![0f32; m * n];
+        let pa = crate::micro::pack_a(&a, m, k, k, 1);
+        let reps = (4e9 / (2.0 * (m * n * k) as f64)).max(1.0) as usize;
+        let t = Instant::now();
+        for _ in 0..reps {
+            let cm = crate::micro::Mat {
+                ptr: c.as_mut_ptr(),
+                ld: n,
+            };
+            // SAFETY: enabled() checked; all buffers match the shapes.
+            unsafe {
+                crate::micro::gemm_packed(
+                    &pa,
+                    m,
+                    k,
+                    b.as_ptr(),
+                    crate::micro::BLayout::Panels,
+                    &cm,
+                    n,
+                    false,
+                )
+            };
+        }
+        Some(2.0 * (m * n * k * reps) as f64 / t.elapsed().as_secs_f64() / 1e9)
+    }
 }

@@ -62,36 +62,47 @@ pub(crate) struct Mat {
     pub ld: usize,
 }
 
+/// How B is laid out.
+#[derive(Clone, Copy)]
+pub(crate) enum BLayout {
+    /// Row-major with this row stride.
+    Rows(usize),
+    /// Column panels of [`NR`], `[panel][k][NR]` (what `im2col_panels` writes): every block
+    /// then streams B sequentially, which the prefetcher follows even for deep k.
+    Panels,
+}
+
 /// `C[0..rows, 0..cols] (+)= A * B` with A from [`pack_a`] (`depth` = k) and B a row-strided
 /// `depth x cols` matrix.
 ///
 /// # Safety
 /// [`enabled`] must be true; `b` must be readable for `depth` rows of `cols` elements and
 /// `c` writable for `rows` rows of `cols` elements at the given strides.
+#[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn gemm_packed(
     pa: &[f32],
     rows: usize,
     depth: usize,
     b: *const f32,
-    ldb: usize,
+    bl: BLayout,
     c: &Mat,
     cols: usize,
     accumulate: bool,
 ) {
     #[cfg(target_arch = "x86_64")]
     {
-        avx512::gemm(pa, rows, depth, b, ldb, c, cols, accumulate)
+        avx512::gemm(pa, rows, depth, b, bl, c, cols, accumulate)
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (pa, rows, depth, b, ldb, c, cols, accumulate);
+        let _ = (pa, rows, depth, b, bl, c, cols, accumulate);
         unreachable!("AVX-512 kernel on a non-x86 target")
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{Mat, MR, NR};
+    use super::{BLayout, Mat, MR, NR};
     use std::arch::x86_64::*;
 
     #[allow(clippy::too_many_arguments)]
@@ -101,7 +112,7 @@ mod avx512 {
         rows: usize,
         depth: usize,
         b: *const f32,
-        ldb: usize,
+        bl: BLayout,
         c: &Mat,
         cols: usize,
         accumulate: bool,
@@ -110,10 +121,24 @@ mod avx512 {
         while n0 < cols {
             let nc = NR.min(cols - n0);
             let masks = lane_masks(nc);
+            let (bp, ldb) = match bl {
+                BLayout::Rows(ld) => (b.add(n0), ld),
+                BLayout::Panels => (b.add(n0 * depth), NR),
+            };
             for (bi, blk) in pa.chunks(depth * MR).enumerate() {
                 let mr = MR.min(rows - bi * MR);
                 let cp = c.ptr.add(bi * MR * c.ld + n0);
-                block(blk.as_ptr(), depth, b.add(n0), ldb, cp, c.ld, mr, masks, accumulate);
+                block(
+                    blk.as_ptr(),
+                    depth,
+                    bp,
+                    ldb,
+                    cp,
+                    c.ld,
+                    mr,
+                    masks,
+                    accumulate,
+                );
             }
             n0 += NR;
         }

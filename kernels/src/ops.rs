@@ -3,7 +3,10 @@
 //! same three ops and the graph stays differentiable however often it is differentiated.
 
 use crate::engine::{self, Elem, Geom};
-use candle_core::{bail, backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{
+    backend::BackendStorage, bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result,
+    Shape, Tensor,
+};
 
 /// Strides, padding and groups shared by a convolution and its gradients. `rank` is 4 for
 /// NCHW (depth is 1 internally) and 5 for NCDHW.
@@ -40,7 +43,10 @@ impl Dt for f64 {
 
 fn slice<'a, T: Dt>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
     let Some(v) = T::get(s) else {
-        bail!("cbem-kernels: {what} has dtype {:?}, expected the dtype of the first argument", s.dtype())
+        bail!(
+            "cbem-kernels: {what} has dtype {:?}, expected the dtype of the first argument",
+            s.dtype()
+        )
     };
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),
@@ -95,10 +101,22 @@ impl ConvCfg {
         }
         if let Some(o) = o {
             if o != oo {
-                bail!("cbem-kernels: output size {o:?} does not match input {i:?} (expected {oo:?})")
+                bail!(
+                    "cbem-kernels: output size {o:?} does not match input {i:?} (expected {oo:?})"
+                )
             }
         }
-        Ok(Geom { n, cin, cout, groups: g, i, o: oo, k, s: self.s, p: self.p })
+        Ok(Geom {
+            n,
+            cin,
+            cout,
+            groups: g,
+            i,
+            o: oo,
+            k,
+            s: self.s,
+            p: self.p,
+        })
     }
 }
 
@@ -160,10 +178,18 @@ struct ConvFwd {
 impl ConvFwd {
     fn run(&self, x: Arg, w: Arg, b: Option<Arg>) -> Result<(CpuStorage, Shape)> {
         let r = self.cfg.rank;
-        let g = self.cfg.geom(dims5(x.1.shape(), r, "input")?, dims5(w.1.shape(), r, "weight")?, None)?;
+        let g = self.cfg.geom(
+            dims5(x.1.shape(), r, "input")?,
+            dims5(w.1.shape(), r, "weight")?,
+            None,
+        )?;
         if let Some(b) = b {
             if b.1.shape().dims() != [g.cout] {
-                bail!("cbem-kernels: bias must be [{}], got {:?}", g.cout, b.1.shape())
+                bail!(
+                    "cbem-kernels: bias must be [{}], got {:?}",
+                    g.cout,
+                    b.1.shape()
+                )
             }
         }
         fn go<T: Dt>(g: &Geom, x: Arg, w: Arg, b: Option<Arg>) -> Result<Vec<T>> {
@@ -171,16 +197,34 @@ impl ConvFwd {
                 Some(b) => Some(slice::<T>(b.0, b.1, "bias")?),
                 None => None,
             };
-            Ok(engine::conv_fwd(g, slice(x.0, x.1, "input")?, slice(w.0, w.1, "weight")?, bs))
+            Ok(engine::conv_fwd(
+                g,
+                slice(x.0, x.1, "input")?,
+                slice(w.0, w.1, "weight")?,
+                bs,
+            ))
         }
         let st = dispatch!(x.0, go, &g, x, w, b);
         Ok((st, out_shape(r, g.n, g.cout, g.o)))
     }
 
-    fn grads(&self, x: &Tensor, w: &Tensor, gr: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn grads(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        gr: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let r = self.cfg.rank;
-        let dx = if x.track_op() { Some(data_t(self.cfg, spatial(x, r)?, gr, w, None)?) } else { None };
-        let dw = if w.track_op() { Some(weight_t(self.cfg, spatial(w, r)?, x, gr)?) } else { None };
+        let dx = if x.track_op() {
+            Some(data_t(self.cfg, spatial(x, r)?, gr, w, None)?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            Some(weight_t(self.cfg, spatial(w, r)?, x, gr)?)
+        } else {
+            None
+        };
         Ok((dx, dw))
     }
 }
@@ -189,10 +233,22 @@ impl CustomOp2 for ConvFwd {
     fn name(&self) -> &'static str {
         "cbem-conv"
     }
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         self.run((s1, l1), (s2, l2), None)
     }
-    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, gr: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        gr: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         self.grads(x, w, gr)
     }
 }
@@ -221,7 +277,11 @@ impl CustomOp3 for ConvFwd {
         gr: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (dx, dw) = self.grads(x, w, gr)?;
-        let db = if b.track_op() { Some(bias_t(self.cfg.rank, gr)?) } else { None };
+        let db = if b.track_op() {
+            Some(bias_t(self.cfg.rank, gr)?)
+        } else {
+            None
+        };
         Ok((dx, dw, db))
     }
 }
@@ -237,14 +297,22 @@ impl ConvBwdData {
         let [n, cout, od, oh, ow] = dims5(dy.1.shape(), r, "grad/input")?;
         let wd = dims5(w.1.shape(), r, "weight")?;
         if wd[0] != cout {
-            bail!("cbem-kernels: weight {:?} does not match {cout} channels of {:?}", w.1.shape(), dy.1.shape())
+            bail!(
+                "cbem-kernels: weight {:?} does not match {cout} channels of {:?}",
+                w.1.shape(),
+                dy.1.shape()
+            )
         }
         let cin = wd[1] * self.cfg.groups;
         let [d, h, ww] = self.isp;
         let g = self.cfg.geom([n, cin, d, h, ww], wd, Some([od, oh, ow]))?;
         if let Some(b) = b {
             if b.1.shape().dims() != [g.cin] {
-                bail!("cbem-kernels: bias must be [{}], got {:?}", g.cin, b.1.shape())
+                bail!(
+                    "cbem-kernels: bias must be [{}], got {:?}",
+                    g.cin,
+                    b.1.shape()
+                )
             }
         }
         fn go<T: Dt>(g: &Geom, dy: Arg, w: Arg, b: Option<Arg>) -> Result<Vec<T>> {
@@ -252,16 +320,34 @@ impl ConvBwdData {
                 Some(b) => Some(slice::<T>(b.0, b.1, "bias")?),
                 None => None,
             };
-            Ok(engine::conv_bwd_data(g, slice(dy.0, dy.1, "grad/input")?, slice(w.0, w.1, "weight")?, bs))
+            Ok(engine::conv_bwd_data(
+                g,
+                slice(dy.0, dy.1, "grad/input")?,
+                slice(w.0, w.1, "weight")?,
+                bs,
+            ))
         }
         let st = dispatch!(dy.0, go, &g, dy, w, b);
         Ok((st, out_shape(r, g.n, g.cin, g.i)))
     }
 
-    fn grads(&self, dy: &Tensor, w: &Tensor, gr: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn grads(
+        &self,
+        dy: &Tensor,
+        w: &Tensor,
+        gr: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let r = self.cfg.rank;
-        let ddy = if dy.track_op() { Some(fwd_t(self.cfg, gr, w, None)?) } else { None };
-        let dw = if w.track_op() { Some(weight_t(self.cfg, spatial(w, r)?, gr, dy)?) } else { None };
+        let ddy = if dy.track_op() {
+            Some(fwd_t(self.cfg, gr, w, None)?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            Some(weight_t(self.cfg, spatial(w, r)?, gr, dy)?)
+        } else {
+            None
+        };
         Ok((ddy, dw))
     }
 }
@@ -270,10 +356,22 @@ impl CustomOp2 for ConvBwdData {
     fn name(&self) -> &'static str {
         "cbem-conv-transpose"
     }
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         self.run((s1, l1), (s2, l2), None)
     }
-    fn bwd(&self, dy: &Tensor, w: &Tensor, _res: &Tensor, gr: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        dy: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        gr: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         self.grads(dy, w, gr)
     }
 }
@@ -302,7 +400,11 @@ impl CustomOp3 for ConvBwdData {
         gr: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (ddy, dw) = self.grads(dy, w, gr)?;
-        let db = if b.track_op() { Some(bias_t(self.cfg.rank, gr)?) } else { None };
+        let db = if b.track_op() {
+            Some(bias_t(self.cfg.rank, gr)?)
+        } else {
+            None
+        };
         Ok((ddy, dw, db))
     }
 }
@@ -316,18 +418,34 @@ impl CustomOp2 for ConvBwdWeight {
     fn name(&self) -> &'static str {
         "cbem-conv-weight-grad"
     }
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let r = self.cfg.rank;
         let xd = dims5(l1.shape(), r, "input")?;
         let [n, cout, od, oh, ow] = dims5(l2.shape(), r, "grad")?;
         if n != xd[0] {
-            bail!("cbem-kernels: batch of input {:?} and grad {:?} differ", l1.shape(), l2.shape())
+            bail!(
+                "cbem-kernels: batch of input {:?} and grad {:?} differ",
+                l1.shape(),
+                l2.shape()
+            )
         }
         let cin_g = xd[1] / self.cfg.groups.max(1);
         let [kd, kh, kw] = self.k;
-        let g = self.cfg.geom(xd, [cout, cin_g, kd, kh, kw], Some([od, oh, ow]))?;
+        let g = self
+            .cfg
+            .geom(xd, [cout, cin_g, kd, kh, kw], Some([od, oh, ow]))?;
         fn go<T: Dt>(g: &Geom, x: Arg, dy: Arg) -> Result<Vec<T>> {
-            Ok(engine::conv_bwd_weight(g, slice(x.0, x.1, "input")?, slice(dy.0, dy.1, "grad")?))
+            Ok(engine::conv_bwd_weight(
+                g,
+                slice(x.0, x.1, "input")?,
+                slice(dy.0, dy.1, "grad")?,
+            ))
         }
         let st = dispatch!(s1, go, &g, (s1, l1), (s2, l2));
         let shape = if r == 4 {
@@ -337,10 +455,24 @@ impl CustomOp2 for ConvBwdWeight {
         };
         Ok((st, shape))
     }
-    fn bwd(&self, x: &Tensor, dy: &Tensor, _res: &Tensor, gr: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        dy: &Tensor,
+        _res: &Tensor,
+        gr: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let r = self.cfg.rank;
-        let dx = if x.track_op() { Some(data_t(self.cfg, spatial(x, r)?, dy, gr, None)?) } else { None };
-        let ddy = if dy.track_op() { Some(fwd_t(self.cfg, x, gr, None)?) } else { None };
+        let dx = if x.track_op() {
+            Some(data_t(self.cfg, spatial(x, r)?, dy, gr, None)?)
+        } else {
+            None
+        };
+        let ddy = if dy.track_op() {
+            Some(fwd_t(self.cfg, x, gr, None)?)
+        } else {
+            None
+        };
         Ok((dx, ddy))
     }
 }

@@ -60,13 +60,17 @@ impl Case {
                                 for a in 0..kd {
                                     for bb in 0..kh {
                                         for c in 0..kw {
-                                            let (Some(iz), Some(iy), Some(ix)) =
-                                                (at(z, a, 0, id), at(y, bb, 1, ih), at(x, c, 2, iw))
-                                            else {
+                                            let (Some(iz), Some(iy), Some(ix)) = (
+                                                at(z, a, 0, id),
+                                                at(y, bb, 1, ih),
+                                                at(x, c, 2, iw),
+                                            ) else {
                                                 continue;
                                             };
-                                            let xi = (((b * cin + ci) * id + iz) * ih + iy) * iw + ix;
-                                            let wi = (((co * cin_g + cl) * kd + a) * kh + bb) * kw + c;
+                                            let xi =
+                                                (((b * cin + ci) * id + iz) * ih + iy) * iw + ix;
+                                            let wi =
+                                                (((co * cin_g + cl) * kd + a) * kh + bb) * kw + c;
                                             f(yi, xi, wi);
                                         }
                                     }
@@ -135,7 +139,10 @@ fn vals(t: &Tensor) -> Result<Vec<f64>> {
 fn rel(got: &[f64], want: &[f64]) -> f64 {
     assert_eq!(got.len(), want.len());
     let scale = want.iter().fold(1e-30f64, |m, v| m.max(v.abs()));
-    got.iter().zip(want).fold(0.0f64, |m, (a, b)| m.max((a - b).abs())) / scale
+    got.iter()
+        .zip(want)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
+        / scale
 }
 
 fn assert_close(what: &str, got: &[f64], want: &[f64], tol: f64) {
@@ -152,7 +159,16 @@ fn forward(c: &Case, rank: usize, x: &Tensor, w: &Tensor, b: Option<&Tensor>) ->
         };
         conv2d(x, w, b, p)
     } else {
-        conv3d(x, w, b, Conv3dParams { stride: c.s, padding: c.p, groups: c.g })
+        conv3d(
+            x,
+            w,
+            b,
+            Conv3dParams {
+                stride: c.s,
+                padding: c.p,
+                groups: c.g,
+            },
+        )
     }
 }
 
@@ -166,9 +182,20 @@ fn check_fwd(c: Case, rank: usize, dt: DType, tol: f64, seed: u64) -> Result<()>
     let r = rng.vec(yd.iter().product());
     let (xv, wv) = (var(&x, c.xd, rank, dt)?, var(&w, c.wd, rank, dt)?);
     let bv = Var::from_tensor(&Tensor::new(b.as_slice(), &Device::Cpu)?.to_dtype(dt)?)?;
-    let y = forward(&c, rank, xv.as_tensor(), wv.as_tensor(), Some(bv.as_tensor()))?;
+    let y = forward(
+        &c,
+        rank,
+        xv.as_tensor(),
+        wv.as_tensor(),
+        Some(bv.as_tensor()),
+    )?;
     assert_eq!(y.dims(), dims(yd, rank).as_slice());
-    assert_close(&format!("{c:?} y"), &vals(&y)?, &c.fwd(&x, &w, Some(&b)), tol);
+    assert_close(
+        &format!("{c:?} y"),
+        &vals(&y)?,
+        &c.fwd(&x, &w, Some(&b)),
+        tol,
+    );
     let gr = y.mul(&tensor(&r, yd, rank, dt)?)?.sum_all()?.backward()?;
     let got = |v: &Var| vals(gr.get(v).expect("gradient"));
     assert_close(&format!("{c:?} dx"), &got(&xv)?, &c.data(&r, &w), tol);
@@ -179,7 +206,14 @@ fn check_fwd(c: Case, rank: usize, dt: DType, tol: f64, seed: u64) -> Result<()>
 
 /// The transposed op is the data gradient of `c`: its input lives in y-space and its output
 /// in x-space.
-fn check_transposed(c: Case, op: [usize; 3], rank: usize, dt: DType, tol: f64, seed: u64) -> Result<()> {
+fn check_transposed(
+    c: Case,
+    op: [usize; 3],
+    rank: usize,
+    dt: DType,
+    tol: f64,
+    seed: u64,
+) -> Result<()> {
     let mut rng = Rng(seed);
     let yd = c.yd();
     let xt = rng.vec(yd.iter().product());
@@ -197,7 +231,12 @@ fn check_transposed(c: Case, op: [usize; 3], rank: usize, dt: DType, tol: f64, s
         };
         conv_transpose2d(xv.as_tensor(), wv.as_tensor(), Some(bv.as_tensor()), p)?
     } else {
-        let p = ConvTranspose3dParams { stride: c.s, padding: c.p, output_padding: op, groups: c.g };
+        let p = ConvTranspose3dParams {
+            stride: c.s,
+            padding: c.p,
+            output_padding: op,
+            groups: c.g,
+        };
         conv_transpose3d(xv.as_tensor(), wv.as_tensor(), Some(bv.as_tensor()), p)?
     };
     assert_eq!(out.dims(), dims(c.xd, rank).as_slice());
@@ -207,7 +246,10 @@ fn check_transposed(c: Case, op: [usize; 3], rank: usize, dt: DType, tol: f64, s
         *v += b[(i / sp) % c.xd[1]];
     }
     assert_close(&format!("T{c:?} y"), &vals(&out)?, &want, tol);
-    let gr = out.mul(&tensor(&r, c.xd, rank, dt)?)?.sum_all()?.backward()?;
+    let gr = out
+        .mul(&tensor(&r, c.xd, rank, dt)?)?
+        .sum_all()?
+        .backward()?;
     let got = |v: &Var| vals(gr.get(v).expect("gradient"));
     assert_close(&format!("T{c:?} dx"), &got(&xv)?, &c.fwd(&r, &w, None), tol);
     assert_close(&format!("T{c:?} dw"), &got(&wv)?, &c.weight(&r, &xt), tol);
@@ -215,7 +257,17 @@ fn check_transposed(c: Case, op: [usize; 3], rank: usize, dt: DType, tol: f64, s
     Ok(())
 }
 
-fn case2(n: usize, cin: usize, h: usize, w: usize, cout: usize, k: [usize; 2], s: usize, p: usize, g: usize) -> Case {
+fn case2(
+    n: usize,
+    cin: usize,
+    h: usize,
+    w: usize,
+    cout: usize,
+    k: [usize; 2],
+    s: usize,
+    p: usize,
+    g: usize,
+) -> Case {
     Case {
         xd: [n, cin, 1, h, w],
         wd: [cout, cin / g, 1, k[0], k[1]],
@@ -240,13 +292,14 @@ fn cases2() -> Vec<Case> {
 }
 
 fn cases3() -> Vec<Case> {
-    let c = |xd: [usize; 5], cout: usize, k: [usize; 3], s: [usize; 3], p: [usize; 3], g: usize| Case {
-        xd,
-        wd: [cout, xd[1] / g, k[0], k[1], k[2]],
-        s,
-        p,
-        g,
-    };
+    let c =
+        |xd: [usize; 5], cout: usize, k: [usize; 3], s: [usize; 3], p: [usize; 3], g: usize| Case {
+            xd,
+            wd: [cout, xd[1] / g, k[0], k[1], k[2]],
+            s,
+            p,
+            g,
+        };
     vec![
         c([1, 5, 7, 9, 11], 4, [3, 3, 3], [1; 3], [1; 3], 1),
         c([2, 3, 7, 9, 11], 4, [3, 3, 3], [2; 3], [1; 3], 1),
@@ -284,16 +337,42 @@ fn conv_transpose2d_matches_naive_loops_f32() -> Result<()> {
     // The hourglass-style upsampling (stride 2, padding 1, output padding 1) and stride 1.
     let up = case2(2, 4, 14, 18, 5, [3, 3], 2, 1, 1);
     check_transposed(up, [0, 1, 1], 4, DType::F32, 1e-5, 71)?;
-    check_transposed(case2(2, 5, 13, 17, 4, [3, 3], 1, 1, 1), [0; 3], 4, DType::F32, 1e-5, 72)?;
-    check_transposed(case2(1, 6, 13, 17, 4, [3, 3], 2, 1, 2), [0; 3], 4, DType::F32, 1e-5, 73)?;
+    check_transposed(
+        case2(2, 5, 13, 17, 4, [3, 3], 1, 1, 1),
+        [0; 3],
+        4,
+        DType::F32,
+        1e-5,
+        72,
+    )?;
+    check_transposed(
+        case2(1, 6, 13, 17, 4, [3, 3], 2, 1, 2),
+        [0; 3],
+        4,
+        DType::F32,
+        1e-5,
+        73,
+    )?;
     Ok(())
 }
 
 #[test]
 fn conv_transpose3d_matches_naive_loops_f32() -> Result<()> {
-    let up = Case { xd: [1, 4, 8, 10, 12], wd: [5, 4, 3, 3, 3], s: [2; 3], p: [1; 3], g: 1 };
+    let up = Case {
+        xd: [1, 4, 8, 10, 12],
+        wd: [5, 4, 3, 3, 3],
+        s: [2; 3],
+        p: [1; 3],
+        g: 1,
+    };
     check_transposed(up, [1; 3], 5, DType::F32, 1e-5, 81)?;
-    let s1 = Case { xd: [2, 3, 5, 6, 7], wd: [4, 3, 3, 3, 3], s: [1; 3], p: [1; 3], g: 1 };
+    let s1 = Case {
+        xd: [2, 3, 5, 6, 7],
+        wd: [4, 3, 3, 3, 3],
+        s: [1; 3],
+        p: [1; 3],
+        g: 1,
+    };
     check_transposed(s1, [0; 3], 5, DType::F32, 1e-5, 82)?;
     Ok(())
 }
@@ -306,7 +385,12 @@ fn conv2d_matches_candle() -> Result<()> {
         let w = Tensor::randn(0f32, 1., (6, 6 / g, 3, 3), &dev)?;
         let want = x.conv2d(&w, p, s, 1, g)?;
         let got = conv2d(&x, &w, None, Conv2dParams::new(s, p).with_groups(g))?;
-        assert_close(&format!("s{s} p{p} g{g}"), &vals(&got)?, &vals(&want)?, 1e-5);
+        assert_close(
+            &format!("s{s} p{p} g{g}"),
+            &vals(&got)?,
+            &vals(&want)?,
+            1e-5,
+        );
     }
     Ok(())
 }
@@ -319,7 +403,12 @@ fn conv_transpose2d_matches_candle() -> Result<()> {
         let w = Tensor::randn(0f32, 1., (5, 4, 3, 3), &dev)?;
         let want = x.conv_transpose2d(&w, p, op, s, 1)?;
         let got = conv_transpose2d(&x, &w, None, ConvTranspose2dParams::new(s, p, op))?;
-        assert_close(&format!("s{s} p{p} op{op}"), &vals(&got)?, &vals(&want)?, 1e-5);
+        assert_close(
+            &format!("s{s} p{p} op{op}"),
+            &vals(&got)?,
+            &vals(&want)?,
+            1e-5,
+        );
     }
     Ok(())
 }
@@ -370,7 +459,12 @@ fn fd_check(c: Case, rank: usize, transposed: Option<[usize; 3]>, seed: u64) -> 
                 x,
                 w,
                 Some(b),
-                ConvTranspose3dParams { stride: c.s, padding: c.p, output_padding: op, groups: c.g },
+                ConvTranspose3dParams {
+                    stride: c.s,
+                    padding: c.p,
+                    output_padding: op,
+                    groups: c.g,
+                },
             )?,
             Some(op) => conv_transpose2d(
                 x,
@@ -391,10 +485,18 @@ fn fd_check(c: Case, rank: usize, transposed: Option<[usize; 3]>, seed: u64) -> 
     let bv = Var::from_tensor(&bt(&b)?)?;
     let gr = run(xv.as_tensor(), wv.as_tensor(), bv.as_tensor())?.backward()?;
     let an = |v: &Var| vals(gr.get(v).expect("gradient"));
-    let (xt, wt, btt) = (tensor(&x, ind, rank, dt)?, tensor(&w, c.wd, rank, dt)?, bt(&b)?);
+    let (xt, wt, btt) = (
+        tensor(&x, ind, rank, dt)?,
+        tensor(&w, c.wd, rank, dt)?,
+        bt(&b)?,
+    );
     let eps = 1e-6;
-    let fx = fd(&x, eps, |v| run(&tensor(v, ind, rank, dt)?, &wt, &btt)?.to_scalar::<f64>())?;
-    let fw = fd(&w, eps, |v| run(&xt, &tensor(v, c.wd, rank, dt)?, &btt)?.to_scalar::<f64>())?;
+    let fx = fd(&x, eps, |v| {
+        run(&tensor(v, ind, rank, dt)?, &wt, &btt)?.to_scalar::<f64>()
+    })?;
+    let fw = fd(&w, eps, |v| {
+        run(&xt, &tensor(v, c.wd, rank, dt)?, &btt)?.to_scalar::<f64>()
+    })?;
     let fb = fd(&b, eps, |v| run(&xt, &wt, &bt(v)?)?.to_scalar::<f64>())?;
     assert_close(&format!("fd {c:?} dx"), &an(&xv)?, &fx, 1e-6);
     assert_close(&format!("fd {c:?} dw"), &an(&wv)?, &fw, 1e-6);
@@ -407,10 +509,27 @@ fn gradients_pass_finite_differences_f64() -> Result<()> {
     fd_check(case2(2, 3, 5, 6, 2, [3, 3], 1, 1, 1), 4, None, 91)?;
     fd_check(case2(1, 4, 7, 6, 4, [3, 3], 2, 1, 2), 4, None, 92)?;
     fd_check(case2(1, 3, 5, 6, 3, [3, 3], 1, 1, 3), 4, None, 93)?;
-    let c3 = Case { xd: [1, 2, 5, 4, 6], wd: [3, 2, 3, 3, 3], s: [2, 1, 2], p: [1; 3], g: 1 };
+    let c3 = Case {
+        xd: [1, 2, 5, 4, 6],
+        wd: [3, 2, 3, 3, 3],
+        s: [2, 1, 2],
+        p: [1; 3],
+        g: 1,
+    };
     fd_check(c3, 5, None, 94)?;
-    let up = Case { xd: [1, 2, 6, 4, 6], wd: [3, 2, 3, 3, 3], s: [2; 3], p: [1; 3], g: 1 };
+    let up = Case {
+        xd: [1, 2, 6, 4, 6],
+        wd: [3, 2, 3, 3, 3],
+        s: [2; 3],
+        p: [1; 3],
+        g: 1,
+    };
     fd_check(up, 5, Some([1; 3]), 95)?;
-    fd_check(case2(1, 2, 8, 6, 3, [3, 3], 2, 1, 1), 4, Some([0, 1, 1]), 96)?;
+    fd_check(
+        case2(1, 2, 8, 6, 3, [3, 3], 2, 1, 1),
+        4,
+        Some([0, 1, 1]),
+        96,
+    )?;
     Ok(())
 }

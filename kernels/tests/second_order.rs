@@ -23,7 +23,11 @@ fn t(v: &[f64], d: &[usize]) -> Result<Tensor> {
 
 /// `h(w) = sum((dL/dx)^2)` with `L = sum(conv(x, w)^2 * r)`, differentiated w.r.t. `w` by
 /// autograd and by central differences.
-fn check(xd: &[usize], wd: &[usize], conv: impl Fn(&Tensor, &Tensor) -> Result<Tensor>) -> Result<()> {
+fn check(
+    xd: &[usize],
+    wd: &[usize],
+    conv: impl Fn(&Tensor, &Tensor) -> Result<Tensor>,
+) -> Result<()> {
     let x = Var::from_tensor(&t(&rand(xd.iter().product(), 3), xd)?)?;
     let w = rand(wd.iter().product(), 5);
     let y0 = conv(x.as_tensor(), &t(&w, wd)?)?;
@@ -34,7 +38,12 @@ fn check(xd: &[usize], wd: &[usize], conv: impl Fn(&Tensor, &Tensor) -> Result<T
         g.get(&x).expect("dx").sqr()?.sum_all()
     };
     let wv = Var::from_tensor(&t(&w, wd)?)?;
-    let an: Vec<f64> = h(&wv)?.backward()?.get(&wv).expect("dw").flatten_all()?.to_vec1()?;
+    let an: Vec<f64> = h(&wv)?
+        .backward()?
+        .get(&wv)
+        .expect("dw")
+        .flatten_all()?
+        .to_vec1()?;
     let eps = 1e-6;
     let mut wp = w.clone();
     let mut worst = 0.0f64;
@@ -54,8 +63,15 @@ fn check(xd: &[usize], wd: &[usize], conv: impl Fn(&Tensor, &Tensor) -> Result<T
 #[test]
 fn second_order_gradients_pass_finite_differences() -> Result<()> {
     std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
-    assert_eq!(Tensor::zeros(1, DType::F64, &Device::Cpu)?.dtype(), DType::F64);
-    check(&[1, 3, 6, 5], &[2, 3, 3, 3], |x, w| conv2d(x, w, None, Conv2dParams::new(2, 1)))?;
-    check(&[1, 2, 4, 5, 3], &[2, 2, 3, 3, 3], |x, w| conv3d(x, w, None, Conv3dParams::new(1, 1)))?;
+    assert_eq!(
+        Tensor::zeros(1, DType::F64, &Device::Cpu)?.dtype(),
+        DType::F64
+    );
+    check(&[1, 3, 6, 5], &[2, 3, 3, 3], |x, w| {
+        conv2d(x, w, None, Conv2dParams::new(2, 1))
+    })?;
+    check(&[1, 2, 4, 5, 3], &[2, 2, 3, 3, 3], |x, w| {
+        conv3d(x, w, None, Conv3dParams::new(1, 1))
+    })?;
     Ok(())
 }

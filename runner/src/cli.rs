@@ -25,13 +25,18 @@ pub const INVALID: f32 = cbem::data::raster::INVALID_DISP;
 pub struct Cli {
     /// The onnxruntime shared library (default: $ORT_DYLIB_PATH, then the project's .ort/, then
     /// next to this executable).
-    #[arg(long, global = true, value_name = "PATH")]
+    #[arg(
+        long,
+        global = true,
+        value_name = "PATH",
+        help_heading = "Global options"
+    )]
     pub ort_lib: Option<PathBuf>,
     /// onnxruntime intra-op threads (default: all available cores).
-    #[arg(long, global = true, value_name = "N")]
+    #[arg(long, global = true, value_name = "N", help_heading = "Global options")]
     pub threads: Option<usize>,
     /// Print one JSON document on stdout instead of text.
-    #[arg(long, global = true)]
+    #[arg(long, global = true, help_heading = "Global options")]
     pub json: bool,
     /// What to do.
     #[command(subcommand)]
@@ -120,7 +125,9 @@ fn resolve_threads(requested: Option<usize>) -> Result<usize> {
     match requested {
         Some(0) => Err(Error::Usage("--threads must be at least 1".into())),
         Some(n) => Ok(n),
-        None => Ok(std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
+        None => Ok(std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)),
     }
 }
 
@@ -134,7 +141,10 @@ fn model_dir(arg: Option<&Path>) -> Result<PathBuf> {
 /// Fails before any expensive work when an output cannot possibly be written; the atomic writer
 /// would catch it too, but only after the whole inference.
 fn check_output_parent(path: &Path, what: &str) -> Result<()> {
-    let parent = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let parent = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     if !parent.is_dir() {
         return Err(Error::Usage(format!(
             "{what} {}: output folder {} does not exist",
@@ -143,7 +153,10 @@ fn check_output_parent(path: &Path, what: &str) -> Result<()> {
         )));
     }
     if path.is_dir() {
-        return Err(Error::Usage(format!("{what} {} is a folder, not a file name", path.display())));
+        return Err(Error::Usage(format!(
+            "{what} {} is a folder, not a file name",
+            path.display()
+        )));
     }
     Ok(())
 }
@@ -163,7 +176,9 @@ pub fn sanitize(disp: &mut Plane) -> usize {
 
 /// Mean over the finite values (images without valid pixels give NaN and are left out).
 fn mean_finite(values: impl Iterator<Item = f64>) -> f64 {
-    let (sum, n) = values.filter(|v| v.is_finite()).fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    let (sum, n) = values
+        .filter(|v| v.is_finite())
+        .fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     if n == 0 {
         f64::NAN
     } else {
@@ -263,7 +278,9 @@ pub fn infer(a: &InferArgs, ort_lib: Option<&Path>, threads: usize) -> Result<In
     if let Some(p) = &a.preview {
         check_output_parent(p, "--preview")?;
         if p == &a.out {
-            return Err(Error::Usage("--preview and --out name the same file".into()));
+            return Err(Error::Usage(
+                "--preview and --out name the same file".into(),
+            ));
         }
     }
 
@@ -301,14 +318,14 @@ pub fn infer(a: &InferArgs, ort_lib: Option<&Path>, threads: usize) -> Result<In
     }
     let write_ms = ms(t);
 
-    let disparity_min_max = disp
-        .data
-        .iter()
-        .filter(|v| **v != INVALID)
-        .fold(None, |acc: Option<(f32, f32)>, &v| match acc {
-            None => Some((v, v)),
-            Some((lo, hi)) => Some((lo.min(v), hi.max(v))),
-        });
+    let disparity_min_max =
+        disp.data
+            .iter()
+            .filter(|v| **v != INVALID)
+            .fold(None, |acc: Option<(f32, f32)>, &v| match acc {
+                None => Some((v, v)),
+                Some((lo, hi)) => Some((lo.min(v), hi.max(v))),
+            });
     Ok(InferReport {
         model: dir,
         ort_lib: lib.path,
@@ -320,7 +337,12 @@ pub fn infer(a: &InferArgs, ort_lib: Option<&Path>, threads: usize) -> Result<In
         invalid_pixels,
         disparity_min_max,
         mpx_per_s: mpx_per_s(left.width * left.height, infer_ms),
-        timings: InferTimings { read_ms, load_ms, infer_ms, write_ms },
+        timings: InferTimings {
+            read_ms,
+            load_ms,
+            infer_ms,
+            write_ms,
+        },
     })
 }
 
@@ -372,25 +394,24 @@ impl EvalSummary {
 }
 
 /// `cbem-run eval`.
-pub fn eval(a: &EvalArgs, ort_lib: Option<&Path>, threads: usize, quiet: bool) -> Result<EvalSummary> {
+pub fn eval(
+    a: &EvalArgs,
+    ort_lib: Option<&Path>,
+    threads: usize,
+    quiet: bool,
+) -> Result<EvalSummary> {
     let format: Format = a
         .format
         .parse()
         .map_err(|e: cbem::Error| Error::Usage(format!("--format {}: {e}", a.format)))?;
     let dir = model_dir(a.model.as_deref())?;
-    if !a.data.is_dir() {
-        return Err(Error::Usage(format!("--data {}: folder does not exist", a.data.display())));
-    }
+    // list_pairs reports a missing folder and an empty listing itself.
     let pairs = list_pairs(&a.data, format)?;
-    if pairs.is_empty() {
-        return Err(Error::Usage(format!(
-            "--data {}: no {} pairs found",
-            a.data.display(),
-            a.format
-        )));
-    }
     if let Some(out) = &a.out_dir {
-        std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.clone(), source })?;
+        std::fs::create_dir_all(out).map_err(|source| Error::Io {
+            path: out.clone(),
+            source,
+        })?;
     }
 
     let t = Instant::now();
@@ -401,7 +422,9 @@ pub fn eval(a: &EvalArgs, ort_lib: Option<&Path>, threads: usize, quiet: bool) -
     let range = engine.manifest().disparity_range;
     let (dmin, dmax) = (a.dmin.unwrap_or(range.min), a.dmax.unwrap_or(range.max));
     if dmin >= dmax {
-        return Err(Error::Usage(format!("evaluated range [{dmin}, {dmax}) is empty")));
+        return Err(Error::Usage(format!(
+            "evaluated range [{dmin}, {dmax}) is empty"
+        )));
     }
 
     let bar = if quiet {
@@ -415,7 +438,10 @@ pub fn eval(a: &EvalArgs, ort_lib: Option<&Path>, threads: usize, quiet: bool) -
         bar.set_message(pair.name.clone());
         let sample = load_sample(pair)?;
         let gt = sample.disp.as_ref().ok_or_else(|| {
-            Error::Usage(format!("pair {}: no ground-truth disparity to evaluate against", pair.name))
+            Error::Usage(format!(
+                "pair {}: no ground-truth disparity to evaluate against",
+                pair.name
+            ))
         })?;
         if (gt.width, gt.height) != (sample.left.width, sample.left.height) {
             return Err(cbem::Error::SizeMismatch {
@@ -438,8 +464,17 @@ pub fn eval(a: &EvalArgs, ort_lib: Option<&Path>, threads: usize, quiet: bool) -
         metrics.push(sample.name.clone(), stats);
         if let Some(out) = &a.out_dir {
             sanitize(&mut disp);
-            write_disparity_tiff(&out.join(format!("{}.tif", sample.name)), &disp, sample.geo.as_ref())?;
-            preview::write(&out.join(format!("{}.png", sample.name)), &disp, range.min, range.max)?;
+            write_disparity_tiff(
+                &out.join(format!("{}.tif", sample.name)),
+                &disp,
+                sample.geo.as_ref(),
+            )?;
+            preview::write(
+                &out.join(format!("{}.png", sample.name)),
+                &disp,
+                range.min,
+                range.max,
+            )?;
         }
         bar.inc(1);
     }

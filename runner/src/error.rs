@@ -70,19 +70,29 @@ pub type Result<T> = std::result::Result<T, Error>;
 impl Error {
     /// Wraps an onnxruntime error with what the runner was doing when it happened.
     pub fn ort<R>(context: impl Into<String>, e: ort::Error<R>) -> Self {
-        Error::Ort { context: context.into(), msg: e.message().to_string() }
+        Error::Ort {
+            context: context.into(),
+            msg: e.message().to_string(),
+        }
     }
 
     /// A model-folder error.
     pub fn model(dir: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
-        Error::Model { dir: dir.into(), msg: msg.into() }
+        Error::Model {
+            dir: dir.into(),
+            msg: msg.into(),
+        }
     }
 
     /// The error as exactly one line, because onnxruntime's messages sometimes span several and the
     /// CLI promises one line per error.
     pub fn one_line(&self) -> String {
         let text = self.to_string();
-        let parts: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
+        let parts: Vec<&str> = text
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty())
+            .collect();
         parts.join(" | ")
     }
 }

@@ -4,6 +4,8 @@
 //! I/O, metrics, the model manifest) and runs the exported ONNX graphs with onnxruntime, loaded at
 //! run time from a shared library (see [`ortlib`]).
 
+#![warn(missing_docs)]
+
 pub mod cli;
 pub mod error;
 pub mod model;

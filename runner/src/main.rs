@@ -33,10 +33,23 @@ fn clap_exit(e: clap::Error) -> ExitCode {
             }
         }
         _ => {
+            // The message is the first paragraph (a heading line plus, for missing arguments,
+            // one indented line per argument); the usage block after the blank line is dropped.
             let rendered = e.render().to_string();
-            let first = rendered.lines().find(|l| !l.trim().is_empty()).unwrap_or("invalid arguments");
-            let first = first.trim().trim_start_matches("error:").trim();
-            eprintln!("error: {first} (see cbem-run --help)");
+            let msg: Vec<&str> = rendered
+                .lines()
+                .map(str::trim)
+                .skip_while(|l| l.is_empty())
+                .take_while(|l| !l.is_empty() && !l.starts_with("Usage:"))
+                .collect();
+            let msg = msg.join(" ");
+            let msg = msg.trim_start_matches("error:").trim();
+            let msg = if msg.is_empty() {
+                "invalid arguments"
+            } else {
+                msg
+            };
+            eprintln!("error: {msg} (see cbem-run --help)");
             ExitCode::FAILURE
         }
     }

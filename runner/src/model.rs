@@ -20,8 +20,10 @@ pub const OUTPUTS: [&str; 2] = ["disparity", "sigma"];
 /// The model folder used when `--model` is not given: `models/default` if present, else
 /// `models/tiny`, each looked up under the project root and then next to the executable.
 pub fn default_model_dir() -> Result<PathBuf> {
-    let exe_dir = std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf));
-    let mut bases = vec![PathBuf::from(PROJECT_ROOT)];
+    let exe_dir = std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(Path::to_path_buf));
+    let mut bases = vec![crate::ortlib::normalise(Path::new(PROJECT_ROOT))];
     bases.extend(exe_dir);
     let mut tried = Vec::new();
     for name in ["models/default", "models/tiny"] {
@@ -54,20 +56,57 @@ impl Engine {
         if !dir.is_dir() {
             return Err(Error::model(dir, "folder does not exist"));
         }
-        let manifest = Manifest::load(dir).map_err(|e| Error::model(dir, e.to_string()))?;
-        manifest.verify(dir).map_err(|e| Error::model(dir, e.to_string()))?;
+        // The manifest's own errors already name the folder or file concerned.
+        let manifest = Manifest::load(dir)?;
+        // Only the core graph is hashed: it is the one file the runner reads, and the candle
+        // weights that `Manifest::verify` would also hash can be hundreds of MB.
         let core = dir.join(&manifest.core.file);
+        let got = cbem::manifest::sha256_file(&core)?;
+        if got != manifest.core.sha256 {
+            return Err(Error::model(
+                dir,
+                format!(
+                    "{}: sha256 {got} does not match model.json ({})",
+                    manifest.core.file, manifest.core.sha256
+                ),
+            ));
+        }
         let ctx = || format!("model {}: building the onnxruntime session", dir.display());
         let session = Session::builder(env)
-            .and_then(|b| b.with_optimization_level(GraphOptimizationLevel::Level3).map_err(ort::Error::<()>::from))
-            .and_then(|b| b.with_intra_threads(threads).map_err(ort::Error::<()>::from))
+            .and_then(|b| {
+                b.with_optimization_level(GraphOptimizationLevel::Level3)
+                    .map_err(ort::Error::<()>::from)
+            })
+            .and_then(|b| {
+                b.with_intra_threads(threads)
+                    .map_err(ort::Error::<()>::from)
+            })
             .and_then(|b| b.with_inter_threads(1).map_err(ort::Error::<()>::from))
             .map_err(|e| Error::ort(ctx(), e))?
             .commit_from_file(&core)
-            .map_err(|e| Error::ort(format!("model {}: loading {}", dir.display(), manifest.core.file), e))?;
-        check_outlets(dir, "input", session.inputs().iter().map(|o| (o.name(), o.dtype())), &INPUTS)?;
-        check_outlets(dir, "output", session.outputs().iter().map(|o| (o.name(), o.dtype())), &OUTPUTS)?;
-        Ok(Engine { dir: dir.to_path_buf(), manifest, session })
+            .map_err(|e| {
+                Error::ort(
+                    format!("model {}: loading {}", dir.display(), manifest.core.file),
+                    e,
+                )
+            })?;
+        check_outlets(
+            dir,
+            "input",
+            session.inputs().iter().map(|o| (o.name(), o.dtype())),
+            &INPUTS,
+        )?;
+        check_outlets(
+            dir,
+            "output",
+            session.outputs().iter().map(|o| (o.name(), o.dtype())),
+            &OUTPUTS,
+        )?;
+        Ok(Engine {
+            dir: dir.to_path_buf(),
+            manifest,
+            session,
+        })
     }
 
     /// The model's manifest.
@@ -102,7 +141,9 @@ impl Engine {
             )));
         }
         if left.data.len() != w * h || right.data.len() != w * h {
-            return Err(Error::Usage(format!("plane data does not match its {w}x{h} size")));
+            return Err(Error::Usage(format!(
+                "plane data does not match its {w}x{h} size"
+            )));
         }
         let shape = [1usize, 1, h, w];
         let lt = TensorRef::from_array_view((shape, left.data.as_slice()))
@@ -113,21 +154,36 @@ impl Engine {
         let outputs = self
             .session
             .run(ort::inputs!["left" => lt, "right" => rt])
-            .map_err(|e| Error::ort(format!("model {}: running the core graph on {w}x{h}", dir.display()), e))?;
+            .map_err(|e| {
+                Error::ort(
+                    format!("model {}: running the core graph on {w}x{h}", dir.display()),
+                    e,
+                )
+            })?;
         let extract = |name: &str| -> Result<Plane> {
             let value = outputs
                 .get(name)
                 .ok_or_else(|| Error::model(&dir, format!("graph returned no output {name:?}")))?;
-            let arr = value
-                .try_extract_array::<f32>()
-                .map_err(|e| Error::ort(format!("model {}: reading output {name:?}", dir.display()), e))?;
+            let arr = value.try_extract_array::<f32>().map_err(|e| {
+                Error::ort(
+                    format!("model {}: reading output {name:?}", dir.display()),
+                    e,
+                )
+            })?;
             if arr.shape() != shape {
                 return Err(Error::model(
                     &dir,
-                    format!("output {name:?} has shape {:?}, the contract wants {shape:?}", arr.shape()),
+                    format!(
+                        "output {name:?} has shape {:?}, the contract wants {shape:?}",
+                        arr.shape()
+                    ),
                 ));
             }
-            Ok(Plane { width: w, height: h, data: arr.iter().copied().collect() })
+            Ok(Plane {
+                width: w,
+                height: h,
+                data: arr.iter().copied().collect(),
+            })
         };
         let disparity = extract(OUTPUTS[0])?;
         let sigma = extract(OUTPUTS[1])?;
@@ -156,11 +212,16 @@ fn check_outlets<'a>(
     }
     for (name, ty) in got {
         let ok = match ty {
-            ValueType::Tensor { ty, shape, .. } => *ty == TensorElementType::Float32 && shape.len() == 4,
+            ValueType::Tensor { ty, shape, .. } => {
+                *ty == TensorElementType::Float32 && shape.len() == 4
+            }
             _ => false,
         };
         if !ok {
-            return Err(Error::model(dir, format!("graph {kind} {name:?} is {ty}, the contract wants f32 [1,1,H,W]")));
+            return Err(Error::model(
+                dir,
+                format!("graph {kind} {name:?} is {ty}, the contract wants f32 [1,1,H,W]"),
+            ));
         }
     }
     Ok(())

@@ -17,7 +17,11 @@ pub const ENV_VAR: &str = "ORT_DYLIB_PATH";
 
 /// The platform's file name of the library (`libonnxruntime.so` on Linux).
 pub fn library_file_name() -> String {
-    format!("{}onnxruntime{}", std::env::consts::DLL_PREFIX, std::env::consts::DLL_SUFFIX)
+    format!(
+        "{}onnxruntime{}",
+        std::env::consts::DLL_PREFIX,
+        std::env::consts::DLL_SUFFIX
+    )
 }
 
 /// Where a located library path came from; explicit sources never fall back to the defaults, so that
@@ -58,7 +62,9 @@ pub struct Located {
 /// Locates the library in the documented order: `flag`, `ORT_DYLIB_PATH`, the project's `.ort/`,
 /// then next to the executable.
 pub fn locate(flag: Option<&Path>) -> Result<Located> {
-    let exe_dir = std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf));
+    let exe_dir = std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(Path::to_path_buf));
     locate_with(flag, std::env::var_os(ENV_VAR), exe_dir.as_deref())
 }
 
@@ -82,7 +88,10 @@ pub fn locate_with(
     }
     for (path, source) in &candidates {
         if path.is_file() {
-            return Ok(Located { path: absolute(path), source: *source });
+            return Ok(Located {
+                path: absolute(path),
+                source: *source,
+            });
         }
     }
     let searched = candidates
@@ -90,14 +99,22 @@ pub fn locate_with(
         .map(|(p, _)| normalise(p).display().to_string())
         .collect::<Vec<_>>()
         .join(", ");
-    Err(Error::OrtNotFound { searched: format!("--ort-lib, {ENV_VAR}, {searched}") })
+    Err(Error::OrtNotFound {
+        searched: format!("--ort-lib, {ENV_VAR}, {searched}"),
+    })
 }
 
 fn explicit(path: &Path, source: LibSource) -> Result<Located> {
     if path.is_file() {
-        Ok(Located { path: absolute(path), source })
+        Ok(Located {
+            path: absolute(path),
+            source,
+        })
     } else {
-        Err(Error::OrtMissing { path: path.to_path_buf(), origin: source.describe() })
+        Err(Error::OrtMissing {
+            path: path.to_path_buf(),
+            origin: source.describe(),
+        })
     }
 }
 
@@ -107,8 +124,9 @@ fn absolute(path: &Path) -> PathBuf {
     std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf())
 }
 
-/// Removes the `runner/..` detour from the compile-time project path for nicer messages.
-fn normalise(path: &Path) -> PathBuf {
+/// Removes the `runner/..` detour from the compile-time project path for nicer messages (lexically:
+/// the path may not exist, so `canonicalize` is no option).
+pub(crate) fn normalise(path: &Path) -> PathBuf {
     let mut out = PathBuf::new();
     for c in path.components() {
         match c {
@@ -128,10 +146,15 @@ fn normalise(path: &Path) -> PathBuf {
 /// break the one-line contract.
 pub fn init(lib: &Located) -> Result<ort::environment::Environment> {
     let builder = ort::init_from(&lib.path).map_err(|e| load_error(&lib.path, e))?;
-    let env = builder
-        .with_name("cbem-run")
-        .build()
-        .map_err(|e| Error::ort(format!("creating the onnxruntime environment ({})", lib.path.display()), e))?;
+    let env = builder.with_name("cbem-run").build().map_err(|e| {
+        Error::ort(
+            format!(
+                "creating the onnxruntime environment ({})",
+                lib.path.display()
+            ),
+            e,
+        )
+    })?;
     env.set_log_level(ort::logging::LogLevel::Fatal);
     Ok(env)
 }
@@ -139,17 +162,27 @@ pub fn init(lib: &Located) -> Result<ort::environment::Environment> {
 fn load_error(path: &Path, e: ort::LoadDynamicError) -> Error {
     use ort::LoadDynamicError as L;
     let msg = match e {
-        L::Dlopen { error, .. } => format!("cannot be loaded as a shared library ({error})"),
+        L::Dlopen { error, .. } => {
+            // libloading's own Display is just "dlopen failed"; the reason is in its source.
+            let why = std::error::Error::source(&error)
+                .map_or_else(|| error.to_string(), |s| s.to_string());
+            format!("cannot be loaded as a shared library ({why})")
+        }
         L::MissingApi { .. } => {
             "not an onnxruntime library (it does not export OrtGetApiBase)".to_string()
         }
-        L::InvalidVersionString => "not a usable onnxruntime library (malformed version string)".to_string(),
+        L::InvalidVersionString => {
+            "not a usable onnxruntime library (malformed version string)".to_string()
+        }
         L::BadVersion { version_str, .. } => format!(
             "onnxruntime {version_str} is too old; cbem-run needs 1.{}.x or newer",
             ort::MINOR_VERSION
         ),
     };
-    Error::OrtLoad { path: path.to_path_buf(), msg }
+    Error::OrtLoad {
+        path: path.to_path_buf(),
+        msg,
+    }
 }
 
 #[cfg(test)]
@@ -186,7 +219,11 @@ mod tests {
         let got = locate_with(None, Some(OsString::new()), Some(dir.path())).unwrap();
         // The project-local copy, when set up, takes precedence over the executable's folder.
         let project = Path::new(PROJECT_ORT_DIR).join(library_file_name());
-        let want = if project.is_file() { LibSource::Project } else { LibSource::ExeDir };
+        let want = if project.is_file() {
+            LibSource::Project
+        } else {
+            LibSource::ExeDir
+        };
         assert_eq!(got.source, want);
     }
 }

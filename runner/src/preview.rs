@@ -23,7 +23,11 @@ pub fn render(disp: &Plane, vmin: f32, vmax: f32) -> (usize, usize, Vec<u8>) {
     let ramp: Vec<f32> = (0..w)
         .map(|x| vmin + span * (x as f32 + 0.5) / w.max(1) as f32)
         .collect();
-    let row = Plane { width: w, height: 1, data: ramp };
+    let row = Plane {
+        width: w,
+        height: 1,
+        data: ramp,
+    };
     let mut row_rgb = colorize(&row, vmin, vmax);
     if vmin < 0.0 && vmax > 0.0 && w > 0 {
         let zero = ((-vmin / span) * w as f32).floor() as usize;

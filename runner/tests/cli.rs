@@ -3,7 +3,7 @@
 //! failure mode, each asserting a single helpful `error:` line, exit code 1, no panic, and no output
 //! file left behind.
 
-use cbem::data::raster::{read_disparity, read_raster, write_raster_tiff, GeoTags, Raster};
+use cbem::data::raster::{read_disparity, read_raster, write_raster_tiff, GeoTags};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -22,7 +22,9 @@ fn ort_lib() -> PathBuf {
 }
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
 }
 
 fn cbem_run(args: &[&str]) -> Output {
@@ -52,7 +54,18 @@ fn write_pair(dir: &Path, w: u32, h: u32) -> (PathBuf, PathBuf) {
 fn infer(left: &Path, right: &Path, out: &Path, extra: &[&str]) -> Output {
     let lib = ort_lib();
     let model = fixture("shift");
-    let mut args = vec!["infer", "--model", s(&model), "--left", s(left), "--right", s(right), "--out", s(out)];
+    let mut args = vec![
+        "infer",
+        "--left",
+        s(left),
+        "--right",
+        s(right),
+        "--out",
+        s(out),
+    ];
+    if !extra.contains(&"--model") {
+        args.extend(["--model", s(&model)]);
+    }
     if !extra.contains(&"--ort-lib") {
         args.extend(["--ort-lib", s(&lib)]);
     }
@@ -63,11 +76,22 @@ fn infer(left: &Path, right: &Path, out: &Path, extra: &[&str]) -> Output {
 /// The failure contract: exit code 1, exactly one `error:` line containing `phrase`, no panic.
 fn assert_one_line_error(out: &Output, phrase: &str) {
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "exit status {:?}, stderr: {stderr}", out.status);
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "exit status {:?}, stderr: {stderr}",
+        out.status
+    );
     assert!(!stderr.contains("panicked"), "panic: {stderr}");
     let lines: Vec<&str> = stderr.lines().collect();
-    assert_eq!(lines.len(), 1, "want exactly one stderr line, got: {stderr}");
+    assert_eq!(
+        lines.len(),
+        1,
+        "want exactly one stderr line, got: {stderr}"
+    );
     assert!(lines[0].starts_with("error: "), "{stderr}");
+    // Shown with --nocapture, to review the wording of every message at once.
+    println!("{}", lines[0]);
     assert!(
         lines[0].to_lowercase().contains(&phrase.to_lowercase()),
         "stderr {stderr:?} lacks {phrase:?}"
@@ -79,7 +103,11 @@ fn assert_no_output(dir: &Path, out: &Path) {
     assert!(!out.exists(), "{} was left behind", out.display());
     for e in std::fs::read_dir(dir).unwrap() {
         let name = e.unwrap().file_name().to_string_lossy().into_owned();
-        assert!(!name.ends_with(".tmp"), "temporary file {name} left in {}", dir.display());
+        assert!(
+            !name.ends_with(".tmp"),
+            "temporary file {name} left in {}",
+            dir.display()
+        );
     }
 }
 
@@ -103,18 +131,29 @@ fn infer_writes_disparity_preview_and_keeps_geotags() {
     let png = dir.path().join("disp.png");
     let res = infer(&lt, &r, &out, &["--preview", s(&png), "--threads", "1"]);
     let stdout = String::from_utf8_lossy(&res.stdout);
-    assert!(res.status.success(), "stderr: {}", String::from_utf8_lossy(&res.stderr));
+    assert!(
+        res.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
     assert!(stdout.contains("Mpx/s"), "no timing in {stdout}");
 
     let disp = read_disparity(&out).unwrap();
     assert_eq!((disp.width, disp.height), (W as usize, H as usize));
-    assert!(disp.data.iter().all(|&v| v == FIXTURE_DISP), "values {:?}", &disp.data[..4]);
+    assert!(
+        disp.data.iter().all(|&v| v == FIXTURE_DISP),
+        "values {:?}",
+        &disp.data[..4]
+    );
     let back = read_raster(&out).unwrap();
     assert_eq!(back.geo.as_ref(), Some(&geo));
 
     let preview = image::open(&png).unwrap();
     assert_eq!(preview.width(), W);
-    assert!(preview.height() > H, "preview should carry a legend strip below the image");
+    assert!(
+        preview.height() > H,
+        "preview should carry a legend strip below the image"
+    );
 }
 
 #[test]
@@ -123,8 +162,13 @@ fn infer_json_report_is_one_document() {
     let (l, r) = write_pair(dir.path(), W, H);
     let out = dir.path().join("disp.tif");
     let res = infer(&l, &r, &out, &["--json"]);
-    assert!(res.status.success(), "stderr: {}", String::from_utf8_lossy(&res.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&res.stdout).expect("stdout is one JSON document");
+    assert!(
+        res.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_slice(&res.stdout).expect("stdout is one JSON document");
     assert_eq!(v["width"], W);
     assert_eq!(v["height"], H);
     assert!(v["timings"]["infer_ms"].is_number());
@@ -158,7 +202,9 @@ fn corrupt_tiff_random_bytes() {
     let dir = tempfile::tempdir().unwrap();
     let (_, r) = write_pair(dir.path(), W, H);
     let bad = dir.path().join("bad.tif");
-    let bytes: Vec<u8> = (0..4096u32).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect();
+    let bytes: Vec<u8> = (0..4096u32)
+        .map(|i| (i.wrapping_mul(2654435761) >> 13) as u8)
+        .collect();
     std::fs::write(&bad, bytes).unwrap();
     let out = dir.path().join("disp.tif");
     let res = infer(&bad, &r, &out, &[]);
@@ -218,7 +264,8 @@ fn nan_pixels_in_float_tiff() {
     let lp = dir.path().join("nan.tif");
     let file = std::fs::File::create(&lp).unwrap();
     let mut enc = tiff::encoder::TiffEncoder::new(file).unwrap();
-    enc.write_image::<tiff::encoder::colortype::Gray32Float>(W, H, &data).unwrap();
+    enc.write_image::<tiff::encoder::colortype::Gray32Float>(W, H, &data)
+        .unwrap();
     let out = dir.path().join("disp.tif");
     let res = infer(&lp, &r, &out, &[]);
     assert_one_line_error(&res, "non-finite");
@@ -230,7 +277,12 @@ fn missing_onnxruntime_library() {
     let dir = tempfile::tempdir().unwrap();
     let (l, r) = write_pair(dir.path(), W, H);
     let out = dir.path().join("disp.tif");
-    let res = infer(&l, &r, &out, &["--ort-lib", "/nonexistent/libonnxruntime.so"]);
+    let res = infer(
+        &l,
+        &r,
+        &out,
+        &["--ort-lib", "/nonexistent/libonnxruntime.so"],
+    );
     assert_one_line_error(&res, "scripts/setup-ort.sh");
     assert_no_output(dir.path(), &out);
 }
@@ -290,6 +342,58 @@ fn model_folder_without_core_onnx() {
     assert_no_output(dir.path(), &out);
 }
 
+/// A copy of the fixture model whose core.onnx is replaced by `bytes`; `fix_sha` keeps model.json
+/// consistent so that onnxruntime itself gets to see the file.
+fn model_with_core(dir: &Path, bytes: &[u8], fix_sha: bool) -> PathBuf {
+    let model = dir.join("model");
+    std::fs::create_dir(&model).unwrap();
+    std::fs::write(model.join("core.onnx"), bytes).unwrap();
+    let text = std::fs::read_to_string(fixture("shift/model.json")).unwrap();
+    let mut m: serde_json::Value = serde_json::from_str(&text).unwrap();
+    if fix_sha {
+        m["core"]["sha256"] = cbem::manifest::sha256_hex(bytes).into();
+    }
+    std::fs::write(model.join("model.json"), serde_json::to_string(&m).unwrap()).unwrap();
+    model
+}
+
+#[test]
+fn model_with_checksum_mismatch() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let model = model_with_core(dir.path(), b"tampered", false);
+    let out = dir.path().join("disp.tif");
+    let res = infer(&l, &r, &out, &["--model", s(&model)]);
+    assert_one_line_error(&res, "does not match model.json");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn model_with_corrupt_onnx_graph() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let model = model_with_core(
+        dir.path(),
+        b"\x08\x08garbage that is not a protobuf model",
+        true,
+    );
+    let out = dir.path().join("disp.tif");
+    let res = infer(&l, &r, &out, &["--model", s(&model)]);
+    assert_one_line_error(&res, "loading core.onnx");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn model_folder_missing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let out = dir.path().join("disp.tif");
+    let missing = dir.path().join("no-model");
+    let res = infer(&l, &r, &out, &["--model", s(&missing)]);
+    assert_one_line_error(&res, "folder does not exist");
+    assert_no_output(dir.path(), &out);
+}
+
 #[test]
 fn model_with_wrong_inputs_is_rejected() {
     let dir = tempfile::tempdir().unwrap();
@@ -314,5 +418,212 @@ fn unwritable_output_path() {
 #[test]
 fn usage_error_is_one_line() {
     let res = cbem_run(&["infer", "--left", "a.png"]);
-    assert_one_line_error(&res, "--help");
+    assert_one_line_error(&res, "--right");
+}
+
+/// A `folder`-layout dataset of two pairs with known errors against the fixture's constant 2.5:
+/// `a` is exact; `b` has ground truth 4.0 (error 1.5) on its top half and -999 below.
+fn write_dataset(root: &Path) {
+    for sub in ["left", "right", "disp"] {
+        std::fs::create_dir_all(root.join(sub)).unwrap();
+    }
+    for name in ["a", "b"] {
+        let tmp = root.join(format!("tmp-{name}"));
+        std::fs::create_dir(&tmp).unwrap();
+        let (l, r) = write_pair(&tmp, W, H);
+        std::fs::rename(l, root.join("left").join(format!("{name}.png"))).unwrap();
+        std::fs::rename(r, root.join("right").join(format!("{name}.png"))).unwrap();
+        std::fs::remove_dir(&tmp).unwrap();
+        let n = (W * H) as usize;
+        let data: Vec<f32> = match name {
+            "a" => vec![FIXTURE_DISP; n],
+            _ => (0..n)
+                .map(|i| if i < n / 2 { 4.0 } else { -999.0 })
+                .collect(),
+        };
+        let gt = cbem::data::raster::Plane {
+            width: W as usize,
+            height: H as usize,
+            data,
+        };
+        cbem::data::raster::write_disparity_tiff(
+            &root.join("disp").join(format!("{name}.tif")),
+            &gt,
+            None,
+        )
+        .unwrap();
+    }
+}
+
+#[test]
+fn eval_json_reports_pooled_and_per_image_metrics() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    write_dataset(&data);
+    let lib = ort_lib();
+    let model = fixture("shift");
+    let res = cbem_run(&[
+        "eval",
+        "--model",
+        s(&model),
+        "--data",
+        s(&data),
+        "--format",
+        "folder",
+        "--ort-lib",
+        s(&lib),
+        "--json",
+    ]);
+    assert!(
+        res.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_slice(&res.stdout).expect("stdout is one JSON document");
+    let close = |v: &serde_json::Value, want: f64| (v.as_f64().unwrap() - want).abs() < 1e-9;
+    let m = &v["metrics"];
+    assert_eq!(m["pooled"]["count"], 288);
+    assert!(close(&m["pooled"]["epe"], 0.5), "{m}");
+    assert!(close(&m["pooled"]["bad1"], 96.0 / 288.0), "{m}");
+    assert!(close(&m["pooled"]["d1"], 0.0), "{m}");
+    assert!(close(&m["mean_per_image"]["epe"], 0.75), "{m}");
+    assert!(close(&v["mean_per_image_bad1"], 0.5), "{v}");
+    assert_eq!(m["per_image"][1]["name"], "b");
+    assert_eq!(v["pairs"], 2);
+    assert!(v["ms_per_pair"].is_number() && v["mpx_per_s"].is_number());
+}
+
+#[test]
+fn eval_text_report_and_out_dir() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    write_dataset(&data);
+    let out = dir.path().join("pred");
+    let lib = ort_lib();
+    let model = fixture("shift");
+    let res = cbem_run(&[
+        "eval",
+        "--model",
+        s(&model),
+        "--data",
+        s(&data),
+        "--format",
+        "folder",
+        "--ort-lib",
+        s(&lib),
+        "--out-dir",
+        s(&out),
+        "--threads",
+        "1",
+    ]);
+    let stdout = String::from_utf8_lossy(&res.stdout);
+    assert!(
+        res.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    for word in [
+        "pooled",
+        "mean/image",
+        "EPE",
+        "D1",
+        "bad1",
+        "ms per pair",
+        "Mpx/s",
+    ] {
+        assert!(stdout.contains(word), "{word:?} missing from {stdout}");
+    }
+    let disp = read_disparity(&out.join("b.tif")).unwrap();
+    assert!(disp.data.iter().all(|&v| v == FIXTURE_DISP));
+    assert!(out.join("a.png").is_file());
+}
+
+#[test]
+fn eval_unknown_format() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = fixture("shift");
+    let res = cbem_run(&[
+        "eval",
+        "--model",
+        s(&model),
+        "--data",
+        s(dir.path()),
+        "--format",
+        "kitti",
+    ]);
+    assert_one_line_error(&res, "expected us3d, whu or folder");
+}
+
+#[test]
+fn eval_empty_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir(dir.path().join("left")).unwrap();
+    std::fs::create_dir(dir.path().join("right")).unwrap();
+    let model = fixture("shift");
+    let res = cbem_run(&[
+        "eval",
+        "--model",
+        s(&model),
+        "--data",
+        s(dir.path()),
+        "--format",
+        "folder",
+    ]);
+    assert_one_line_error(&res, "no stereo pairs found");
+}
+
+#[test]
+fn ort_dylib_path_naming_a_missing_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let out = dir.path().join("disp.tif");
+    let model = fixture("shift");
+    let res = Command::new(env!("CARGO_BIN_EXE_cbem-run"))
+        .args([
+            "infer",
+            "--model",
+            s(&model),
+            "--left",
+            s(&l),
+            "--right",
+            s(&r),
+            "--out",
+            s(&out),
+        ])
+        .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
+        .output()
+        .expect("cannot start cbem-run");
+    assert_one_line_error(&res, "(from ORT_DYLIB_PATH) does not exist");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn default_library_discovery_finds_the_project_copy() {
+    // Without --ort-lib and ORT_DYLIB_PATH the binary must find the same library the tests use.
+    ort_lib();
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let out = dir.path().join("disp.tif");
+    let model = fixture("shift");
+    let res = cbem_run(&[
+        "infer",
+        "--model",
+        s(&model),
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        res.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    assert!(
+        res.stderr.is_empty(),
+        "onnxruntime or the runner wrote to stderr on success"
+    );
 }

@@ -288,6 +288,15 @@ const ROOF_COLOURS: [[f32; 3]; 7] = [
     [0.82, 0.82, 0.80],
 ];
 
+const CAR_COLOURS: [[f32; 3]; 6] = [
+    [0.85, 0.85, 0.85],
+    [0.08, 0.08, 0.09],
+    [0.55, 0.56, 0.58],
+    [0.60, 0.10, 0.10],
+    [0.12, 0.20, 0.45],
+    [0.75, 0.72, 0.62],
+];
+
 struct Sun {
     /// Unit vector towards the sun in (east, south, up).
     s: [f32; 3],
@@ -345,6 +354,7 @@ fn build_scene(cfg: &SynthConfig, rng: &mut ChaCha8Rng, w: usize, h: usize, sun:
     let grass_colour = [0.26f32, 0.34, 0.18];
     let asphalt = [0.21f32, 0.21, 0.22];
     let mut albedo = vec![[0.0f32; 3]; n];
+    let mut cars: Vec<usize> = Vec::new();
     let class = vec![GROUND; n];
     for y in 0..h {
         for x in 0..w {
@@ -358,7 +368,30 @@ fn build_scene(cfg: &SynthConfig, rng: &mut ChaCha8Rng, w: usize, h: usize, sun:
                 let (across, along) = if along_v { (mu, v) } else { (mv, u) };
                 let line = (across - sw * 0.5).abs() < 0.12 && along.rem_euclid(6.0) < 3.0;
                 let edge = across < 0.25 || across > sw - 0.25;
-                if line || edge {
+                // Parked and driving cars: one slot every 7 m per lane, hashed.
+                let lane = usize::from(across > sw * 0.5);
+                let street = if along_v {
+                    (u / bu).floor() as i32
+                } else {
+                    (v / bv).floor() as i32 + 100_000
+                };
+                let slot = (along / 7.0).floor();
+                let pos = along - slot * 7.0;
+                let centre = sw * (0.25 + 0.5 * lane as f32);
+                let car = hash(slot as i32, street * 2 + lane as i32, seeds[4]);
+                if car > 0.1 && (1.0..5.5).contains(&pos) && (across - centre).abs() < 0.9 {
+                    let pick = hash(slot as i32, street * 2 + lane as i32, seeds[5]);
+                    let k = (pick * 0.5 + 0.5) * CAR_COLOURS.len() as f32;
+                    let cc = CAR_COLOURS[(k as usize).min(CAR_COLOURS.len() - 1)];
+                    // The windscreen reads darker than the body.
+                    let glass = (2.2..3.0).contains(&pos);
+                    cars.push(i);
+                    if glass {
+                        [cc[0] * 0.35, cc[1] * 0.35, cc[2] * 0.35]
+                    } else {
+                        cc
+                    }
+                } else if line || edge {
                     [0.78, 0.77, 0.72]
                 } else {
                     let k = 0.85 + 0.3 * (0.5 + 0.5 * t);
@@ -366,7 +399,7 @@ fn build_scene(cfg: &SynthConfig, rng: &mut ChaCha8Rng, w: usize, h: usize, sun:
                 }
             } else {
                 let g = (mask[i] * 3.0).clamp(-1.0, 1.0) * 0.5 + 0.5;
-                let k = 0.7 + 0.6 * (0.5 + 0.5 * t) + 0.15 * tex2[i];
+                let k = 0.65 + 0.6 * (0.5 + 0.5 * t) + 0.3 * tex2[i];
                 let mut out = [0.0; 3];
                 for ch in 0..3 {
                     out[ch] = (ground_colour[ch] * (1.0 - g) + grass_colour[ch] * g) * k;
@@ -387,6 +420,12 @@ fn build_scene(cfg: &SynthConfig, rng: &mut ChaCha8Rng, w: usize, h: usize, sun:
             let gy = (height[y1 * w + x] - height[y0 * w + x]) / ((y1 - y0).max(1) as f32 * gsd);
             direct[y * w + x] = sun.direct(gx, gy);
         }
+    }
+
+    // Cars after the terrain lighting, so their edges do not tilt the ground normals.
+    for &i in &cars {
+        height[i] += 1.5;
+        direct[i] = sun.s[2];
     }
 
     let mut scene = Scene {
@@ -1261,7 +1300,7 @@ mod tests {
         let occ = p.occluded.iter().filter(|&&o| o).count();
         assert!(occ > 20, "occluded pixels: {occ}");
         assert!(occ < p.occluded.len() / 4, "occluded pixels: {occ}");
-        // No buildings, no trees, flat terrain: nothing is occluded.
+        // No buildings, no trees, flat terrain: only cars (1.5 m) can hide anything.
         let empty = SynthConfig {
             building_density: 0.0,
             tree_density: 0.0,
@@ -1269,7 +1308,8 @@ mod tests {
             ..cfg
         };
         let p = generate_pair(&empty, 1, 0);
-        assert_eq!(p.occluded.iter().filter(|&&o| o).count(), 0);
+        let occ_empty = p.occluded.iter().filter(|&&o| o).count();
+        assert!(occ_empty * 4 < occ, "empty {occ_empty} vs buildings {occ}");
     }
 
     #[test]

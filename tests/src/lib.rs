@@ -1,1 +1,57 @@
-//! Cross-crate test helpers.
+//! Shared helpers of the cross-crate tests: deterministic inputs and an exported tiny model.
+
+use cbem::config::{ModelConfig, TrainConfig};
+use cbem::data::raster::Plane;
+use cbem::train::{build_model, files, named_vars, save_tensors, seeded_init, RunConfig};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// A textured, VHR-like intensity plane in [0, 1] (sum of incommensurate sinusoids plus blocks),
+/// and the right view of it shifted by `shift` px (left(x) = right(x - shift)).
+pub fn textured_pair(w: usize, h: usize, shift: f32) -> (Plane, Plane) {
+    let f = |x: f32, y: f32| {
+        let blocks = if ((x / 9.0).floor() as i64 + (y / 7.0).floor() as i64) % 2 == 0 { 0.15 } else { 0.0 };
+        (0.45 + 0.2 * (0.37 * x).sin() * (0.21 * y).cos() + 0.1 * (0.11 * x + 0.17 * y).sin() + blocks)
+            .clamp(0.0, 1.0)
+    };
+    let mut l = Vec::with_capacity(w * h);
+    let mut r = Vec::with_capacity(w * h);
+    for y in 0..h {
+        for x in 0..w {
+            l.push(f(x as f32, y as f32));
+            r.push(f(x as f32 + shift, y as f32));
+        }
+    }
+    (Plane::new(w, h, l), Plane::new(w, h, r))
+}
+
+/// Writes a run folder holding a seeded, untrained model of `preset` (config + final weights), as
+/// `cbem train` would, so that `cbem::exporter::export_run` can export it.
+pub fn write_untrained_run(run: &Path, preset: &str, seed: u64) -> anyhow::Result<()> {
+    std::fs::create_dir_all(run)?;
+    let rc = RunConfig {
+        model: ModelConfig::preset(preset)?,
+        train: TrainConfig::preset(preset)?,
+        data: "none".into(),
+        format: "us3d".into(),
+    };
+    let (vm, _) = build_model(&rc.model)?;
+    seeded_init(&vm, seed)?;
+    std::fs::write(run.join(files::CONFIG), serde_json::to_string_pretty(&rc)?)?;
+    let t: HashMap<_, _> = named_vars(&vm).into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
+    save_tensors(&run.join(files::WEIGHTS), &t)?;
+    Ok(())
+}
+
+/// Max and mean absolute difference of two equally long slices.
+pub fn abs_diff(a: &[f32], b: &[f32]) -> (f32, f32) {
+    assert_eq!(a.len(), b.len());
+    let mut max = 0f32;
+    let mut sum = 0f64;
+    for (x, y) in a.iter().zip(b) {
+        let d = (x - y).abs();
+        max = max.max(d);
+        sum += d as f64;
+    }
+    (max, (sum / a.len().max(1) as f64) as f32)
+}
