@@ -21,8 +21,8 @@ fn main() {
     t("conv2d s2 8->8 64^2 fwd+bwd", || { x.as_tensor().conv2d(w2.as_tensor(), 1, 2, 1, 1).unwrap().sum_all().unwrap().backward().unwrap(); });
     let v = Var::from_tensor(&Tensor::rand(0f32, 1., (4, 16, 8, 16, 16), &dev).unwrap()).unwrap();
     let w3 = Var::from_tensor(&Tensor::rand(0f32, 1., (12, 16, 3, 3, 3), &dev).unwrap()).unwrap();
-    t("conv3d 16->12 8x16x16 fwd", || { cbem::ops::conv3d(v.as_tensor(), w3.as_tensor(), 1).unwrap(); });
-    t("conv3d 16->12 fwd+bwd", || { cbem::ops::conv3d(v.as_tensor(), w3.as_tensor(), 1).unwrap().sum_all().unwrap().backward().unwrap(); });
+    t("conv3d 16->12 8x16x16 fwd", || { cbem::ops::conv3d(v.as_tensor(), w3.as_tensor(), None, 1, 1).unwrap(); });
+    t("conv3d 16->12 fwd+bwd", || { cbem::ops::conv3d(v.as_tensor(), w3.as_tensor(), None, 1, 1).unwrap().sum_all().unwrap().backward().unwrap(); });
     let (vm, model) = cbem::train::build_model(&cfg).unwrap();
     let _ = vm; let _ = DType::F32;
     t("model fwd", || { model.forward(&l, &r).unwrap(); });

@@ -82,15 +82,26 @@ pub fn smoothness(disp: &Tensor, img: &Tensor, scale: f32, edge_alpha: f32) -> R
 pub struct LossParts {
     /// Weighted total (differentiable).
     pub total: Tensor,
-    /// Appearance term value.
+    /// Appearance term value (mean over pyramid levels).
     pub appearance: f32,
     /// Smoothness term value.
     pub smoothness: f32,
 }
 
-/// Unsupervised loss of a left disparity given the pair: appearance of the right view warped by
-/// the disparity against the left, over pixels whose match lies inside the right image, plus
-/// edge-aware smoothness.
+/// Area downsampling of [B, C, H, W] by an integer factor (H, W multiples of it).
+pub fn area_down(x: &Tensor, f: usize) -> Result<Tensor> {
+    if f == 1 {
+        return Ok(x.clone());
+    }
+    x.avg_pool2d(f)
+}
+
+/// Unsupervised loss of a left disparity given the pair. The appearance of the right view warped
+/// by the disparity is compared with the left over pixels whose match lies inside the right
+/// image, on an image pyramid (full resolution and each factor in `levels`, with the disparity
+/// area-downsampled and divided by the factor): a coarse level keeps the loss informative when
+/// the disparity is several pixels off, where full-resolution photometry is flat. Plus
+/// edge-aware smoothness at full resolution. H and W must be multiples of the largest level.
 pub fn unsupervised(
     left: &Tensor,
     right: &Tensor,
@@ -98,16 +109,32 @@ pub fn unsupervised(
     cfg: &LossConfig,
     dmax: f32,
 ) -> Result<LossParts> {
-    let (warped, inside) = ops::warp_x(right, disp)?;
-    let ap = appearance(left, &warped, cfg.alpha)?.mean_keepdim(1)?;
-    let ap = masked_mean(&ap, &inside)?;
+    // Compare radiometrically matched views: the two satellite images differ in gain and offset,
+    // which plain L1 would count as error at the true disparity.
+    let left = &((ops::standardize(left)? * 0.2)? + 0.5)?;
+    let right = &((ops::standardize(right)? * 0.2)? + 0.5)?;
+    let mut ap_total: Option<Tensor> = None;
+    let (_, _, h, w) = disp.dims4()?;
+    let mut n = 0usize;
+    for &f in &[1usize, 2, 4, 8] {
+        if h % f != 0 || w % f != 0 || h / f < 4 || w / f < 4 {
+            continue;
+        }
+        let (l, r) = (area_down(left, f)?, area_down(right, f)?);
+        let d = (area_down(disp, f)? / f as f64)?;
+        let (warped, inside) = ops::warp_x(&r, &d)?;
+        let ap = appearance(&l, &warped, cfg.alpha)?.mean_keepdim(1)?;
+        let ap = masked_mean(&ap, &inside)?;
+        ap_total = Some(match ap_total {
+            None => ap,
+            Some(t) => (t + ap)?,
+        });
+        n += 1;
+    }
+    let ap = (ap_total.ok_or_else(|| candle_core::Error::Msg("image too small for the loss".into()))? / n as f64)?;
     let sm = smoothness(disp, left, dmax, cfg.edge_alpha)?;
     let total = ((&ap * cfg.w_ap as f64)? + (&sm * cfg.w_sm as f64)?)?;
-    Ok(LossParts {
-        appearance: ap.to_scalar::<f32>()?,
-        smoothness: sm.to_scalar::<f32>()?,
-        total,
-    })
+    Ok(LossParts { appearance: ap.to_scalar::<f32>()?, smoothness: sm.to_scalar::<f32>()?, total })
 }
 
 #[cfg(test)]

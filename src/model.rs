@@ -14,6 +14,7 @@ pub struct FeatureNet {
     enc: Vec<(Act<Conv2d>, Act<Conv2d>)>,
     up16: Act<Conv2d>,
     fuse8: Act<Conv2d>,
+    gwc: Conv2d,
     concat: Conv2d,
 }
 
@@ -31,17 +32,14 @@ impl FeatureNet {
         }
         let up16 = act(nn::conv2d(vb.pp("up16"), c[3], c[2], 3, 1)?);
         let fuse8 = act(nn::conv2d(vb.pp("fuse8"), 2 * c[2], c[2], 3, 1)?);
+        let gwc = nn::conv2d(vb.pp("gwc"), c[2], c[2], 3, 1)?;
         let concat = nn::conv2d(vb.pp("concat"), c[2], cfg.concat_channels, 1, 1)?;
-        Ok(FeatureNet {
-            enc,
-            up16,
-            fuse8,
-            concat,
-        })
+        Ok(FeatureNet { enc, up16, fuse8, gwc, concat })
     }
 
     /// Standardised image [B, 1, H, W] -> (group-correlation features, concatenation features)
-    /// at 1/8.
+    /// at 1/8. The correlation features are linear and unit-norm per pixel, so that correlation
+    /// measures similarity rather than brightness from the first step on.
     pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let mut skips = Vec::new();
         let mut h = x.clone();
@@ -51,8 +49,9 @@ impl FeatureNet {
         }
         let u = self.up16.forward(&nn::upsample2(&skips[3])?)?;
         let f8 = self.fuse8.forward(&Tensor::cat(&[&u, &skips[2]], 1)?)?;
+        let g = ops::l2_normalize(&self.gwc.forward(&f8)?)?;
         let cc = self.concat.forward(&f8)?;
-        Ok((f8, cc))
+        Ok((g, cc))
     }
 
     /// ONNX emission of [`FeatureNet::forward`].
@@ -68,8 +67,10 @@ impl FeatureNet {
         let u = self.up16.emit(g, &up)?;
         let cat = g.concat(&[&u, &skips[2]], 1);
         let f8 = self.fuse8.emit(g, &cat)?;
+        let gw = self.gwc.emit(g, &f8)?;
+        let gn = ops::emit_l2_normalize(g, &gw);
         let cc = self.concat.emit(g, &f8)?;
-        Ok((f8, cc))
+        Ok((gn, cc))
     }
 }
 

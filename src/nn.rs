@@ -36,8 +36,7 @@ pub fn conv2d(vb: VarBuilder, cin: usize, cout: usize, k: usize, stride: usize) 
 
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = ops::conv2d(x, &self.w, self.stride, self.pad)?;
-        y.broadcast_add(&self.b.reshape((1, (), 1, 1))?)
+        ops::conv2d(x, &self.w, Some(&self.b), self.stride, self.pad)
     }
 }
 
@@ -84,8 +83,7 @@ pub fn conv3d(vb: VarBuilder, cin: usize, cout: usize, k: usize) -> Result<Conv3
 
 impl Module for Conv3d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = ops::conv3d(x, &self.w, self.pad)?;
-        y.broadcast_add(&self.b.reshape((1, (), 1, 1, 1))?)
+        ops::conv3d(x, &self.w, Some(&self.b), 1, self.pad)
     }
 }
 

@@ -7,83 +7,18 @@
 use candle_core::{DType, Result, Tensor, D};
 use cbem_export::{Attr, GraphBuilder};
 
-/// Taps of one spatial dimension: `k` views of the zero-padded `x` along `dim`, each `n_out` long
-/// with stride `stride`, so that tap `t` at output `i` reads input `t + stride * i`.
-fn taps(x: &Tensor, dim: usize, k: usize, stride: usize, n_out: usize) -> Result<Vec<Tensor>> {
-    (0..k)
-        .map(|t| {
-            if stride == 1 {
-                return x.narrow(dim, t, n_out);
-            }
-            // rows t, t+s, ...: take s*n_out rows, fold them as [n_out, s] and keep the first
-            let need = stride * n_out;
-            let avail = x.dim(dim)? - t;
-            let v = if avail >= need {
-                x.narrow(dim, t, need)?
-            } else {
-                x.narrow(dim, t, avail)?.pad_with_zeros(dim, 0, need - avail)?
-            };
-            let mut shape = v.dims().to_vec();
-            shape[dim] = n_out;
-            shape.insert(dim + 1, stride);
-            v.reshape(shape)?.narrow(dim + 1, 0, 1)?.squeeze(dim + 1)
-        })
-        .collect()
+/// 2-D convolution, NCHW, zero padding, optional bias: the single entry point for every 2-D conv
+/// of the model. It runs the project's CPU kernels (`cbem-kernels`: implicit GEMM forward and
+/// GEMM-class gradients as candle custom ops), many times faster than candle's own conv2d and
+/// its naive transposed-conv backward on the model's layer shapes.
+pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, stride: usize, pad: usize) -> Result<Tensor> {
+    cbem_kernels::conv2d(x, w, b, cbem_kernels::Conv2dParams::new(stride, pad))
 }
 
-/// 2-D convolution, NCHW, zero padding, as im2col (tap views stacked into channels) followed by
-/// one batched GEMM. candle's own conv2d and, above all, its backward (a naive transposed conv)
-/// are many times slower on the model's small-channel layers; every op used here has a fast
-/// backward. The single entry point for every 2-D conv of the model.
-pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
-    let (b, c, h, wd) = x.dims4()?;
-    let (o, ci, kh, kw) = w.dims4()?;
-    if ci != c {
-        candle_core::bail!("conv2d: input has {c} channels, kernel expects {ci}")
-    }
-    let ho = (h + 2 * pad - kh) / stride + 1;
-    let wo = (wd + 2 * pad - kw) / stride + 1;
-    let cols = if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
-        x.reshape((b, c, h * wd))?
-    } else {
-        let xp = if pad > 0 { x.pad_with_zeros(2, pad, pad)?.pad_with_zeros(3, pad, pad)? } else { x.clone() };
-        let mut all = Vec::with_capacity(kh * kw);
-        for row in taps(&xp, 2, kh, stride, ho)? {
-            all.extend(taps(&row, 3, kw, stride, wo)?);
-        }
-        Tensor::stack(&all, 2)?.reshape((b, c * kh * kw, ho * wo))?
-    };
-    let w2 = w.reshape((o, c * kh * kw))?;
-    w2.broadcast_matmul(&cols)?.reshape((b, o, ho, wo))
-}
-
-/// 3-D convolution, stride 1, NCDHW, zero padding `pad` in all three dimensions, as im2col over
-/// the kd*kh*kw taps followed by one batched GEMM (candle 0.11 has no conv3d; SPEC §8).
-pub fn conv3d(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
-    let (b, c, d, h, wd) = x.dims5()?;
-    let (o, ci, kd, kh, kw) = w.dims5()?;
-    if ci != c {
-        candle_core::bail!("conv3d: input has {c} channels, kernel expects {ci}")
-    }
-    let (dout, ho, wo) = (d + 2 * pad + 1 - kd, h + 2 * pad + 1 - kh, wd + 2 * pad + 1 - kw);
-    let cols = if kd * kh * kw == 1 && pad == 0 {
-        x.reshape((b, c, d * h * wd))?
-    } else {
-        let xp = if pad > 0 {
-            x.pad_with_zeros(2, pad, pad)?.pad_with_zeros(3, pad, pad)?.pad_with_zeros(4, pad, pad)?
-        } else {
-            x.clone()
-        };
-        let mut all = Vec::with_capacity(kd * kh * kw);
-        for zt in taps(&xp, 2, kd, 1, dout)? {
-            for yt in taps(&zt, 3, kh, 1, ho)? {
-                all.extend(taps(&yt, 4, kw, 1, wo)?);
-            }
-        }
-        Tensor::stack(&all, 2)?.reshape((b, c * kd * kh * kw, dout * ho * wo))?
-    };
-    let w2 = w.reshape((o, c * kd * kh * kw))?;
-    w2.broadcast_matmul(&cols)?.reshape((b, o, dout, ho, wo))
+/// 3-D convolution, NCDHW, zero padding in all three dimensions, optional bias, through the
+/// project's kernels (candle 0.11 has no conv3d; SPEC §8).
+pub fn conv3d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, stride: usize, pad: usize) -> Result<Tensor> {
+    cbem_kernels::conv3d(x, w, b, cbem_kernels::Conv3dParams::new(stride, pad))
 }
 
 /// LeakyReLU with the model's slope.
@@ -109,6 +44,22 @@ pub fn emit_standardize(g: &mut GraphBuilder, x: &str) -> String {
     let sd = g.node("Sqrt", &[&var], vec![]);
     let sd = g.add_scalar(&sd, 1e-3);
     g.div(&xc, &sd)
+}
+
+/// Divides [B, C, H, W] features by their per-pixel L2 norm over channels (plus 1e-6).
+pub fn l2_normalize(x: &Tensor) -> Result<Tensor> {
+    let n = (x.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
+    x.broadcast_div(&(n + 1e-6)?)
+}
+
+/// ONNX emission of [`l2_normalize`].
+pub fn emit_l2_normalize(g: &mut GraphBuilder, x: &str) -> String {
+    let sq = g.mul(x, x);
+    let s = g.reduce_sum(&sq, &[1], true);
+    let s = g.add_scalar(&s, 1e-12);
+    let n = g.node("Sqrt", &[&s], vec![]);
+    let n = g.add_scalar(&n, 1e-6);
+    g.div(x, &n)
 }
 
 /// Shifts an [.., W] tensor right by `s` pixels (negative: left), filling with zeros:
@@ -395,7 +346,7 @@ mod tests {
         let dims = (2, 3, 5, 6, 7);
         let x = Tensor::randn(0f32, 1., (2, 3, 5, 6, 7), &dev).unwrap();
         let w = Tensor::randn(0f32, 1., (4, 3, 3, 3, 3), &dev).unwrap();
-        let y = conv3d(&x, &w, 1).unwrap();
+        let y = conv3d(&x, &w, None, 1, 1).unwrap();
         assert_eq!(y.dims(), &[2, 4, 5, 6, 7]);
         let want = naive_conv3d(
             &x.flatten_all().unwrap().to_vec1().unwrap(),
@@ -420,7 +371,7 @@ mod tests {
             let x = Tensor::randn(0f32, 1., (2, 5, h, w), &dev).unwrap();
             let wt = Tensor::randn(0f32, 1., (4, 5, k, k), &dev).unwrap();
             let want = x.conv2d(&wt, pad, stride, 1, 1).unwrap();
-            let got = conv2d(&x, &wt, stride, pad).unwrap();
+            let got = conv2d(&x, &wt, None, stride, pad).unwrap();
             assert_eq!(got.dims(), want.dims());
             let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             // sums of 45 unit-normal products: 1e-4 absolute is ~1e-6 relative
@@ -434,8 +385,8 @@ mod tests {
         let x = Var::from_tensor(&Tensor::randn(0f64, 1., (1, 2, 5, 6), &dev).unwrap()).unwrap();
         let w = Var::from_tensor(&Tensor::randn(0f64, 1., (3, 2, 3, 3), &dev).unwrap()).unwrap();
         let target = Tensor::randn(0f64, 1., (1, 3, 3, 3), &dev).unwrap();
-        let f = |x: &Tensor, w: &Tensor| conv2d(x, w, 2, 1).unwrap().mul(&target).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
-        let y = conv2d(x.as_tensor(), w.as_tensor(), 2, 1).unwrap().mul(&target).unwrap().sum_all().unwrap();
+        let f = |x: &Tensor, w: &Tensor| conv2d(x, w, None, 2, 1).unwrap().mul(&target).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+        let y = conv2d(x.as_tensor(), w.as_tensor(), None, 2, 1).unwrap().mul(&target).unwrap().sum_all().unwrap();
         let g = y.backward().unwrap();
         for (var, other_is_x) in [(&x, false), (&w, true)] {
             let grad: Vec<f64> = g.get(var).unwrap().flatten_all().unwrap().to_vec1().unwrap();

@@ -7,20 +7,45 @@
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use cbem_kernels::{
-    conv2d, conv3d, conv_transpose2d, Conv2dParams, Conv3dParams, ConvTranspose2dParams,
+    conv2d, conv2d_relu, conv3d, conv_transpose2d, conv_transpose3d, mse_loss, Conv2dParams,
+    Conv3dParams, ConvTranspose2dParams, ConvTranspose3dParams,
 };
 use std::time::Instant;
 
-fn median_ms(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+#[repr(C)]
+struct Timespec {
+    sec: i64,
+    nsec: i64,
+}
+
+extern "C" {
+    fn clock_gettime(clk: i32, ts: *mut Timespec) -> i32;
+}
+
+/// CPU time of the whole process (all threads), in ms: on a shared machine this shows the
+/// work done independently of how much of the wall time other processes took.
+fn cpu_ms() -> f64 {
+    const CLOCK_PROCESS_CPUTIME_ID: i32 = 2;
+    let mut ts = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: plain libc call writing into a properly laid out timespec.
+    unsafe { clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    ts.sec as f64 * 1e3 + ts.nsec as f64 * 1e-6
+}
+
+/// Median wall ms and median process-CPU ms of `runs` timed runs after one warm-up.
+fn median_ms(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, f64)> {
     f()?;
-    let mut t: Vec<f64> = (0..runs)
-        .map(|_| {
-            let a = Instant::now();
-            f().map(|_| a.elapsed().as_secs_f64() * 1e3)
-        })
-        .collect::<Result<_>>()?;
-    t.sort_by(|a, b| a.total_cmp(b));
-    Ok(t[t.len() / 2])
+    let mut wall = Vec::new();
+    let mut cpu = Vec::new();
+    for _ in 0..runs {
+        let (a, c) = (Instant::now(), cpu_ms());
+        f()?;
+        cpu.push(cpu_ms() - c);
+        wall.push(a.elapsed().as_secs_f64() * 1e3);
+    }
+    wall.sort_by(|a, b| a.total_cmp(b));
+    cpu.sort_by(|a, b| a.total_cmp(b));
+    Ok((wall[wall.len() / 2], cpu[cpu.len() / 2]))
 }
 
 fn vm_hwm_mb() -> f64 {
@@ -54,7 +79,10 @@ fn candle_conv3d(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
 
 #[derive(Clone, Copy, PartialEq)]
 enum Impl {
+    /// Our convolutions, candle's ReLU and MSE.
     Ours,
+    /// Our convolutions with the ReLU fused in, and our MSE loss.
+    OursFused,
     Candle,
 }
 
@@ -102,17 +130,23 @@ impl TrainStep {
         let mut y = self.x.clone();
         for i in 0..4 {
             let (w, b) = (self.ws[i].as_tensor(), self.bs[i].as_tensor());
+            let p = Conv2dParams::new(1, 1);
             y = match self.which {
-                Impl::Ours => conv2d(&y, w, Some(b), Conv2dParams::new(1, 1))?,
+                Impl::OursFused if i < 3 => conv2d_relu(&y, w, Some(b), p)?,
+                Impl::Ours | Impl::OursFused => conv2d(&y, w, Some(b), p)?,
                 Impl::Candle => y
                     .conv2d(w, 1, 1, 1, 1)?
                     .broadcast_add(&b.reshape((1, 32, 1, 1))?)?,
             };
-            if i < 3 {
+            if i < 3 && self.which != Impl::OursFused {
                 y = y.relu()?;
             }
         }
-        let loss = (y - &self.t)?.sqr()?.mean_all()?;
+        let loss = if self.which == Impl::OursFused {
+            mse_loss(&y, &self.t)?
+        } else {
+            (y - &self.t)?.sqr()?.mean_all()?
+        };
         self.opt.backward_step(&loss)?;
         loss.to_scalar::<f32>()
     }
@@ -121,8 +155,9 @@ impl TrainStep {
 struct Row {
     name: &'static str,
     gflop: f64,
-    ours: f64,
-    candle: f64,
+    /// (wall ms, process CPU ms)
+    ours: (f64, f64),
+    candle: (f64, f64),
 }
 
 fn main() -> Result<()> {
@@ -145,14 +180,20 @@ fn main() -> Result<()> {
     let x3 = Tensor::randn(0f32, 1., (1, 32, 24, 128, 128), &dev)?;
     let w3 = (Tensor::randn(0f32, 1., (32, 32, 3, 3, 3), &dev)? * 0.1)?;
     let f3 = 2.0 * 24.0 * 16384.0 * 32.0 * 32.0 * 27.0 / 1e9;
+    // Input of the 2x upsampling back to 1x32x24x128x128.
+    let xs = Tensor::randn(0f32, 1., (1, 32, 12, 64, 64), &dev)?;
     let p2 = Conv2dParams::new(1, 1);
     let p3 = Conv3dParams::new(1, 1);
 
     let fwd_bwd = |which: Impl, x: &Tensor, w: &Tensor, three: bool| -> Result<()> {
         let (xv, wv) = (Var::from_tensor(x)?, Var::from_tensor(w)?);
         let y = match (which, three) {
-            (Impl::Ours, false) => conv2d(xv.as_tensor(), wv.as_tensor(), None, p2)?,
-            (Impl::Ours, true) => conv3d(xv.as_tensor(), wv.as_tensor(), None, p3)?,
+            (Impl::Ours | Impl::OursFused, false) => {
+                conv2d(xv.as_tensor(), wv.as_tensor(), None, p2)?
+            }
+            (Impl::Ours | Impl::OursFused, true) => {
+                conv3d(xv.as_tensor(), wv.as_tensor(), None, p3)?
+            }
             (Impl::Candle, false) => xv.as_tensor().conv2d(wv.as_tensor(), 1, 1, 1, 1)?,
             (Impl::Candle, true) => candle_conv3d(xv.as_tensor(), wv.as_tensor(), 1)?,
         };
@@ -160,13 +201,13 @@ fn main() -> Result<()> {
         let _ = (g.get(&xv).expect("dx"), g.get(&wv).expect("dw"));
         Ok(())
     };
-    let run_case = |name: &str, which: Impl| -> Result<f64> {
+    let run_case = |name: &str, which: Impl| -> Result<(f64, f64)> {
         let slow = which == Impl::Candle && name.starts_with("conv3d");
         let n = if slow { runs.min(3) } else { runs };
         match name {
             "conv2d-fwd" => median_ms(n, || {
                 match which {
-                    Impl::Ours => conv2d(&x2, &w2, None, p2)?,
+                    Impl::Ours | Impl::OursFused => conv2d(&x2, &w2, None, p2)?,
                     Impl::Candle => x2.conv2d(&w2, 1, 1, 1, 1)?,
                 };
                 Ok(())
@@ -174,7 +215,7 @@ fn main() -> Result<()> {
             "conv2d-fwd+bwd" => median_ms(n, || fwd_bwd(which, &x2, &w2, false)),
             "conv_transpose2d" => median_ms(n, || {
                 match which {
-                    Impl::Ours => {
+                    Impl::Ours | Impl::OursFused => {
                         conv_transpose2d(&x2, &w2, None, ConvTranspose2dParams::new(1, 1, 0))?
                     }
                     Impl::Candle => x2.conv_transpose2d(&w2, 1, 0, 1, 1)?,
@@ -183,14 +224,25 @@ fn main() -> Result<()> {
             }),
             "conv3d-fwd" => median_ms(n, || {
                 match which {
-                    Impl::Ours => conv3d(&x3, &w3, None, p3)?,
+                    Impl::Ours | Impl::OursFused => conv3d(&x3, &w3, None, p3)?,
                     Impl::Candle => candle_conv3d(&x3, &w3, 1)?,
                 };
                 Ok(())
             }),
             "conv3d-fwd+bwd" => median_ms(n, || fwd_bwd(which, &x3, &w3, true)),
-            "train-step" => {
-                let mut ts = TrainStep::new(which)?;
+            // Hourglass down/up-sampling; candle has no direct equivalent, so ours only.
+            "conv3d-s2-fwd" | "conv_transpose3d-up2x" if which == Impl::Candle => {
+                Ok((f64::NAN, f64::NAN))
+            }
+            "conv3d-s2-fwd" => median_ms(n, || {
+                conv3d(&x3, &w3, None, Conv3dParams::new(2, 1)).map(|_| ())
+            }),
+            "conv_transpose3d-up2x" => median_ms(n, || {
+                conv_transpose3d(&xs, &w3, None, ConvTranspose3dParams::upsample2x()).map(|_| ())
+            }),
+            "train-step" | "train-step-fused" => {
+                let fused = name.ends_with("fused") && which == Impl::Ours;
+                let mut ts = TrainStep::new(if fused { Impl::OursFused } else { which })?;
                 median_ms(n, || ts.step().map(|_| ()))
             }
             _ => unreachable!(),
@@ -207,15 +259,18 @@ fn main() -> Result<()> {
         ("conv_transpose2d", f2),
         ("conv3d-fwd", f3),
         ("conv3d-fwd+bwd", 3.0 * f3),
+        ("conv3d-s2-fwd", f3 / 8.0),
+        ("conv_transpose3d-up2x", f3 / 8.0),
         ("train-step", train_flops),
+        ("train-step-fused", train_flops),
     ]
     .into_iter()
     .filter(|(n, _)| on(n))
     .map(|(name, gflop)| Row {
         name,
         gflop,
-        ours: f64::NAN,
-        candle: f64::NAN,
+        ours: (f64::NAN, f64::NAN),
+        candle: (f64::NAN, f64::NAN),
     })
     .collect();
 
@@ -236,22 +291,33 @@ fn main() -> Result<()> {
         println!("conv3d ours vs stacked conv2d: max abs diff {d:.2e}");
     }
     if std::env::var("BENCH_SKIP_CANDLE").is_err() {
+        let mut plain_step = (f64::NAN, f64::NAN);
         for r in rows.iter_mut() {
+            // The fused row differs only on our side; candle's step is the same net.
+            if r.name == "train-step-fused" && !plain_step.0.is_nan() {
+                r.candle = plain_step;
+                continue;
+            }
             r.candle = run_case(r.name, Impl::Candle)?;
+            if r.name.starts_with("train-step") {
+                plain_step = r.candle;
+            }
         }
     }
-    println!("\n| case | GFLOP | ours ms | ours GFLOP/s | candle ms | candle GFLOP/s | speed-up |");
-    println!("|---|---|---|---|---|---|---|");
+    println!("\n| case | GFLOP | ours ms | ours GFLOP/s | ours CPU ms | candle ms | candle GFLOP/s | candle CPU ms | speed-up |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for r in &rows {
         println!(
-            "| {} | {:.2} | {:.1} | {:.0} | {:.1} | {:.0} | {:.1}x |",
+            "| {} | {:.2} | {:.1} | {:.0} | {:.0} | {:.1} | {:.0} | {:.0} | {:.1}x |",
             r.name,
             r.gflop,
-            r.ours,
-            r.gflop / r.ours * 1e3,
-            r.candle,
-            r.gflop / r.candle * 1e3,
-            r.candle / r.ours
+            r.ours.0,
+            r.gflop / r.ours.0 * 1e3,
+            r.ours.1,
+            r.candle.0,
+            r.gflop / r.candle.0 * 1e3,
+            r.candle.1,
+            r.candle.0 / r.ours.0
         );
     }
     println!("final VmHWM: {:.0} MB", vm_hwm_mb());

@@ -2,7 +2,7 @@
 //! the `gemm` crate. Everything is expressed as a 3-D convolution on NCDHW data; 2-D callers
 //! use a depth of 1.
 
-use crate::micro::{self, BLayout, Mat, NR};
+use crate::micro::{self, BLayout, Mat};
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 use std::any::TypeId;
@@ -107,6 +107,14 @@ fn fast_f32<T: Elem>(s: &[T]) -> Option<&[f32]> {
     }
 }
 
+/// `v` as `Vec<T>`; only called where [`fast_f32`] established that `T` is f32.
+fn from_f32<T: Elem>(v: Vec<f32>) -> Vec<T> {
+    assert_eq!(TypeId::of::<T>(), TypeId::of::<f32>());
+    let mut v = std::mem::ManuallyDrop::new(v);
+    // SAFETY: T is f32, so layout, length and capacity carry over unchanged.
+    unsafe { Vec::from_raw_parts(v.as_mut_ptr().cast::<T>(), v.len(), v.capacity()) }
+}
+
 /// Raw pointer that rayon tasks may share; every task writes a disjoint region.
 #[derive(Clone, Copy)]
 struct SyncPtr<T>(*mut T);
@@ -200,69 +208,6 @@ fn im2col<T: Elem>(g: &Geom, x: &[T], nch: usize, t: Tile, col: &mut [T]) {
     }
 }
 
-/// [`im2col`] written as column panels `[panel][row][NR]` for the AVX-512 kernel (`col`
-/// holds `ceil(cols / NR) * rows * NR` elements; the tail of the last panel is left as is
-/// because the kernel masks it).
-fn im2col_panels<T: Elem>(g: &Geom, x: &[T], nch: usize, t: Tile, col: &mut [T]) {
-    let [id, ih, iw] = g.i;
-    let [_, oh, ow] = g.o;
-    let [kd, kh, kw] = g.k;
-    let [sd, sh, sw] = g.s;
-    let [pd, ph, pw] = g.p;
-    let pt = t.cols(ow);
-    let krows = nch * kd * kh * kw;
-    let plane = ih * iw;
-    let vol = id * plane;
-    for (pb, panel) in col.chunks_mut(krows * NR).take(pt.div_ceil(NR)).enumerate() {
-        let p0 = pb * NR;
-        let p1 = (p0 + NR).min(pt);
-        let mut rows = panel.chunks_mut(NR);
-        for c in 0..nch {
-            let xc = &x[c * vol..][..vol];
-            for kz in 0..kd {
-                for ky in 0..kh {
-                    for kx in 0..kw {
-                        let dst = rows.next().expect("panel rows");
-                        let (lo, hi) = valid_range(ow, sw, kx, pw, iw);
-                        let mut p = p0;
-                        while p < p1 {
-                            let r = t.r0 + p / ow;
-                            let ox0 = p % ow;
-                            let len = (ow - ox0).min(p1 - p);
-                            let seg = &mut dst[p - p0..][..len];
-                            p += len;
-                            let (iz, iy) =
-                                match (tap(r / oh, sd, kz, pd, id), tap(r % oh, sh, ky, ph, ih)) {
-                                    (Some(a), Some(b)) => (a, b),
-                                    _ => {
-                                        seg.fill(T::ZERO);
-                                        continue;
-                                    }
-                                };
-                            let src = &xc[iz * plane + iy * iw..][..iw];
-                            // Valid part of this segment, in segment coordinates.
-                            let a = lo.clamp(ox0, ox0 + len) - ox0;
-                            let b = hi.clamp(ox0, ox0 + len) - ox0;
-                            seg[..a].fill(T::ZERO);
-                            seg[b.max(a)..].fill(T::ZERO);
-                            if a < b {
-                                let s0 = (ox0 + a) * sw + kx - pw;
-                                if sw == 1 {
-                                    seg[a..b].copy_from_slice(&src[s0..s0 + b - a]);
-                                } else {
-                                    for (j, v) in seg[a..b].iter_mut().enumerate() {
-                                        *v = src[s0 + j * sw];
-                                    }
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
 /// Adjoint of [`im2col`]: scatter-adds the `(nch*kvol) x tile_cols` matrix `col` into `nch`
 /// channels of one image `x`.
 fn col2im<T: Elem>(g: &Geom, x: &mut [T], nch: usize, t: Tile, col: &[T]) {
@@ -312,6 +257,9 @@ fn col2im<T: Elem>(g: &Geom, x: &mut [T], nch: usize, t: Tile, col: &[T]) {
 
 /// Forward convolution: `y[n, co] = b[co] + sum w[co, ci, k] * x[n, ci, o*s + k - p]`.
 pub(crate) fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: Option<&[T]>) -> Vec<T> {
+    if let (Some(xf), Some(wf)) = (fast_f32(x), fast_f32(w)) {
+        return from_f32(conv_fwd_implicit(g, xf, wf, b.and_then(fast_f32)));
+    }
     let (isz, osz, kc) = (g.isz(), g.osz(), g.kc());
     let (cin_g, cout_g, ow) = (g.cin_g(), g.cout_g(), g.o[2]);
     let mut y = vec![T::ZERO; g.n * g.cout * osz];
@@ -320,11 +268,6 @@ pub(crate) fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: Option<&[T]>) -> 
     let ntiles = rows.div_ceil(rpt);
     let items = g.n * g.groups * ntiles;
     let yp = SyncPtr(y.as_mut_ptr());
-    let packs: Option<Vec<Vec<f32>>> = fast_f32(w).map(|wf| {
-        (0..g.groups)
-            .map(|gi| micro::pack_a(&wf[gi * cout_g * kc..], cout_g, kc, kc, 1))
-            .collect()
-    });
     (0..items)
         .into_par_iter()
         .for_each_init(Vec::<T>::new, |col, it| {
@@ -337,13 +280,8 @@ pub(crate) fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: Option<&[T]>) -> 
             };
             let pt = t.cols(ow);
             let xs = &x[(n * g.cin + gi * cin_g) * isz..][..cin_g * isz];
-            if packs.is_some() {
-                col.resize(kc * pt.div_ceil(NR) * NR, T::ZERO);
-                im2col_panels(g, xs, cin_g, t, col);
-            } else {
-                col.resize(kc * pt, T::ZERO);
-                im2col(g, xs, cin_g, t, col);
-            }
+            col.resize(kc * pt, T::ZERO);
+            im2col(g, xs, cin_g, t, col);
             let c0 = gi * cout_g;
             // SAFETY: item (n, gi, ti) alone writes rows c0..c0+cout_g, columns of tile ti.
             unsafe {
@@ -352,24 +290,6 @@ pub(crate) fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: Option<&[T]>) -> 
                     for co in 0..cout_g {
                         std::slice::from_raw_parts_mut(dst.add(co * osz), pt).fill(b[c0 + co]);
                     }
-                }
-                if let Some(packs) = &packs {
-                    let c = Mat {
-                        ptr: dst.cast::<f32>(),
-                        ld: osz,
-                    };
-                    let bp = col.as_ptr().cast::<f32>();
-                    micro::gemm_packed(
-                        &packs[gi],
-                        cout_g,
-                        kc,
-                        bp,
-                        BLayout::Panels,
-                        &c,
-                        pt,
-                        b.is_some(),
-                    );
-                    return;
                 }
                 gemm(
                     cout_g,
@@ -401,6 +321,11 @@ pub(crate) fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: Option<&[T]>) -> 
 /// plus an optional per-input-channel bias (the transposed convolution's own bias).
 /// Each task owns a disjoint range of input channels, so col2im needs no synchronisation.
 pub(crate) fn conv_bwd_data<T: Elem>(g: &Geom, dy: &[T], w: &[T], b: Option<&[T]>) -> Vec<T> {
+    if let (Some(dyf), Some(wf), true) = (fast_f32(dy), fast_f32(w), g.s == [1; 3]) {
+        if (0..3).all(|a| g.p[a] < g.k[a]) {
+            return from_f32(data_as_forward(g, dyf, wf, b.and_then(fast_f32)));
+        }
+    }
     let (isz, osz, kc, kvol) = (g.isz(), g.osz(), g.kc(), g.kvol());
     let (cin_g, cout_g, ow) = (g.cin_g(), g.cout_g(), g.o[2]);
     let mut dx = vec![T::ZERO; g.n * g.cin * isz];
@@ -427,14 +352,22 @@ pub(crate) fn conv_bwd_data<T: Elem>(g: &Geom, dy: &[T], w: &[T], b: Option<&[T]
             let dxs = unsafe {
                 std::slice::from_raw_parts_mut(dxp.get().add((n * g.cin + ch0) * isz), clen * isz)
             };
-            if let Some(b) = b {
-                for (c, plane) in dxs.chunks_mut(isz).enumerate() {
-                    plane.fill(b[ch0 + c]);
-                }
+            // Always written before col2im reads it: reading the untouched calloc pages first
+            // would fault each page twice (zero page, then copy on write).
+            for (c, plane) in dxs.chunks_mut(isz).enumerate() {
+                plane.fill(b.map_or(T::ZERO, |b| b[ch0 + c]));
             }
             let mrows = clen * kvol;
-            let pack = fast_f32(w)
-                .map(|wf| micro::pack_a(&wf[gi * cout_g * kc + c0 * kvol..], mrows, cout_g, 1, kc));
+            let pack = fast_f32(w).map(|wf| {
+                micro::pack_a(
+                    &wf[gi * cout_g * kc + c0 * kvol..],
+                    mrows,
+                    cout_g,
+                    1,
+                    kc,
+                    rpt * ow,
+                )
+            });
             for ti in 0..ntiles {
                 let t = Tile {
                     r0: ti * rpt,
@@ -624,47 +557,195 @@ fn sum_parts<T: Elem>(
     acc
 }
 
-/// Channels-last copy of each (image, group): `[n][group][space][cin_g]`, so that one kernel
-/// tap of one pixel is a contiguous run of `cin_g` values.
-fn channels_last(g: &Geom, x: &[f32]) -> Vec<f32> {
-    let (isz, cin_g) = (g.isz(), g.cin_g());
-    let mut out = vec![0.0f32; x.len()];
-    const SB: usize = 64;
-    // Blocks of SB pixels keep the cin_g source lines of a block in L1.
-    out.par_chunks_mut(cin_g * SB)
-        .enumerate()
-        .for_each(|(bi, dst)| {
-            for (j, run) in dst.chunks_mut(cin_g).enumerate() {
-                let flat = bi * SB + j; // (image, group) * isz + pixel
-                let (ng, sp) = (flat / isz, flat % isz);
-                let src = &x[ng * cin_g * isz + sp..];
-                for (c, v) in run.iter_mut().enumerate() {
-                    *v = src[c * isz];
+/// Zero-padded copy of the input in which every (image, channel, depth, row) line of the
+/// padded width `wp` is split into `sw` phases (`col = phase + sw * q` is stored at
+/// `phase * qlen + q`). Every kernel tap of every output pixel is then in bounds, and for any
+/// W stride the tap row of consecutive output pixels is contiguous: the kernel reads it in place.
+struct Padded {
+    data: Vec<f32>,
+    /// Padded depth and height.
+    dp: usize,
+    hp: usize,
+    /// Length of one phase and of one split line (`sw * qlen`).
+    qlen: usize,
+    line: usize,
+}
+
+impl Padded {
+    fn new(g: &Geom, x: &[f32]) -> Self {
+        let [id, ih, iw] = g.i;
+        let [pd, ph, pw] = g.p;
+        let sw = g.s[2];
+        let (dp, hp, wp) = (id + 2 * pd, ih + 2 * ph, iw + 2 * pw);
+        let qlen = wp.div_ceil(sw);
+        let line = sw * qlen;
+        let vol = dp * hp * line;
+        let mut data = vec![0.0f32; g.n * g.cin * vol];
+        data.par_chunks_mut(vol).enumerate().for_each(|(nc, dst)| {
+            let src = &x[nc * g.isz()..][..g.isz()];
+            for z in 0..id {
+                for y in 0..ih {
+                    let d = &mut dst[((z + pd) * hp + y + ph) * line..][..line];
+                    let s = &src[(z * ih + y) * iw..][..iw];
+                    if sw == 1 {
+                        d[pw..pw + iw].copy_from_slice(s);
+                    } else {
+                        // Phase by phase, without a division per element.
+                        for (phase, dq) in d.chunks_mut(qlen).enumerate() {
+                            // q with pw <= phase + sw*q < pw + iw
+                            let lo = pw.saturating_sub(phase).div_ceil(sw);
+                            let hi = (pw + iw).saturating_sub(phase).div_ceil(sw).min(qlen);
+                            for q in lo..hi {
+                                dq[q] = s[phase + sw * q - pw];
+                            }
+                        }
+                    }
                 }
             }
         });
-    out
+        Self {
+            data,
+            dp,
+            hp,
+            qlen,
+            line,
+        }
+    }
+
+    fn vol(&self) -> usize {
+        self.dp * self.hp * self.line
+    }
+
+    /// Offset of kernel row (c, kz, ky, kx) from the position of output pixel 0 of a row.
+    fn tap_offsets(&self, g: &Geom) -> Vec<usize> {
+        let [kd, kh, kw] = g.k;
+        let sw = g.s[2];
+        let mut offs = Vec::with_capacity(g.kc());
+        for c in 0..g.cin_g() {
+            for kz in 0..kd {
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        let tap = (kx % sw) * self.qlen + kx / sw;
+                        offs.push(c * self.vol() + (kz * self.hp + ky) * self.line + tap);
+                    }
+                }
+            }
+        }
+        offs
+    }
+
+    /// Offset of output row `r` (a (depth, height) pair) of image `n`, group `gi`.
+    fn row_base(&self, g: &Geom, n: usize, gi: usize, r: usize) -> usize {
+        let (oz, oy) = (r / g.o[1], r % g.o[1]);
+        (n * g.cin + gi * g.cin_g()) * self.vol()
+            + (oz * g.s[0] * self.hp + oy * g.s[1]) * self.line
+    }
 }
 
-/// AVX-512 weight gradient: `dw'[co][tap][ci] += dy_tile * colT`, where `colT` holds, per
-/// pixel, all taps of the channels-last input as panels of `NR` columns; permuted back to
-/// `[co][ci][tap]` at the end.
-fn conv_bwd_weight_f32(g: &Geom, x: &[f32], dy: &[f32]) -> Vec<f32> {
-    let (isz, osz, kc, kvol) = (g.isz(), g.osz(), g.kc(), g.kvol());
-    let (cin_g, cout_g) = (g.cin_g(), g.cout_g());
-    let [id, ih, iw] = g.i;
-    let [_, oh, ow] = g.o;
+/// Unit-stride data gradient as a forward convolution of `dy` with the flipped, transposed
+/// kernel and padding `k - 1 - p`: it then runs on the implicit-GEMM kernel with no col2im.
+fn data_as_forward(g: &Geom, dy: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
+    let (cin_g, cout_g, kvol) = (g.cin_g(), g.cout_g(), g.kvol());
     let [kd, kh, kw] = g.k;
-    let [sd, sh, sw] = g.s;
-    let [pd, ph, pw] = g.p;
-    let xcl = channels_last(g, x);
+    let gt = Geom {
+        n: g.n,
+        cin: g.cout,
+        cout: g.cin,
+        groups: g.groups,
+        i: g.o,
+        o: g.i,
+        k: g.k,
+        s: [1; 3],
+        p: [0, 1, 2].map(|a| g.k[a] - 1 - g.p[a]),
+    };
+    let mut wt = vec![0.0f32; w.len()];
+    for gi in 0..g.groups {
+        for co in 0..cout_g {
+            for ci in 0..cin_g {
+                let src = &w[((gi * cout_g + co) * cin_g + ci) * kvol..][..kvol];
+                let dst = &mut wt[((gi * cin_g + ci) * cout_g + co) * kvol..][..kvol];
+                for z in 0..kd {
+                    for y in 0..kh {
+                        for x in 0..kw {
+                            dst[(z * kh + y) * kw + x] =
+                                src[((kd - 1 - z) * kh + kh - 1 - y) * kw + kw - 1 - x];
+                        }
+                    }
+                }
+            }
+        }
+    }
+    conv_fwd_implicit(&gt, dy, &wt, b)
+}
+
+/// Output rows per work item: enough items to balance the threads, few enough to amortise.
+fn rows_per_item(g: &Geom) -> usize {
+    let total = g.n * g.groups * g.rows();
+    (total / (16 * num_threads())).clamp(1, 8)
+}
+
+/// Forward convolution as an implicit GEMM: the AVX-512 kernel reads
+/// each tap row straight from the padded input, so no im2col buffer is written at all.
+fn conv_fwd_implicit(g: &Geom, x: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
+    let (osz, kc, ow) = (g.osz(), g.kc(), g.o[2]);
+    let cout_g = g.cout_g();
+    let xp = Padded::new(g, x);
+    let offs = xp.tap_offsets(g);
+    let packs: Vec<micro::Packed> = (0..g.groups)
+        .map(|gi| micro::pack_a(&w[gi * cout_g * kc..], cout_g, kc, kc, 1, ow))
+        .collect();
+    let mut y = vec![0.0f32; g.n * g.cout * osz];
     let rows = g.rows();
-    let rpt = g.rows_per_tile(kc, 4);
+    let rpi = rows_per_item(g);
+    let per = rows.div_ceil(rpi);
+    let yp = SyncPtr(y.as_mut_ptr());
+    (0..g.n * g.groups * per).into_par_iter().for_each(|it| {
+        let (ng, ri) = (it / per, it % per);
+        let (n, gi) = (ng / g.groups, ng % g.groups);
+        let c0 = gi * cout_g;
+        for r in ri * rpi..((ri + 1) * rpi).min(rows) {
+            // SAFETY: item (n, gi, rows) alone writes these output rows; B reads stay inside
+            // the padded input by construction.
+            unsafe {
+                let dst = yp.get().add((n * g.cout + c0) * osz + r * ow);
+                if let Some(b) = b {
+                    for co in 0..cout_g {
+                        std::slice::from_raw_parts_mut(dst.add(co * osz), ow).fill(b[c0 + co]);
+                    }
+                }
+                let src = xp.data.as_ptr().add(xp.row_base(g, n, gi, r));
+                let c = Mat { ptr: dst, ld: osz };
+                micro::gemm_packed(
+                    &packs[gi],
+                    cout_g,
+                    kc,
+                    src,
+                    BLayout::Offsets(&offs),
+                    &c,
+                    ow,
+                    b.is_some(),
+                );
+            }
+        }
+    });
+    y
+}
+
+/// AVX-512 weight gradient: `dw^T[kcol, co] += x_tap[kcol, p] * dy^T[p, co]`, one output row
+/// at a time, with tap rows read in place from the phase-split padded input; the `dy` rows
+/// are transposed (cheap: `cout_g` values per pixel against `kc * cout_g` multiply-adds).
+/// Transposed back to `[co][kcol]` at the end.
+fn conv_bwd_weight_f32(g: &Geom, x: &[f32], dy: &[f32]) -> Vec<f32> {
+    let (osz, kc) = (g.osz(), g.kc());
+    let (cout_g, ow) = (g.cout_g(), g.o[2]);
+    let rows = g.rows();
+    let xp = Padded::new(g, x);
+    let offs = xp.tap_offsets(g);
+    let rpt = rows_per_item(g);
     let ntiles = rows.div_ceil(rpt);
     let items = g.n * g.groups * ntiles;
-    let nkb = kc.div_ceil(NR);
-    let dwp = sum_parts::<f32>(items, g.cout * kc, |range, dw| {
-        let mut colt: Vec<f32> = Vec::new();
+    let dwt = sum_parts::<f32>(items, g.groups * kc * cout_g, |range, acc| {
+        let mut dyt: Vec<f32> = Vec::new();
         for it in range {
             let ti = it % ntiles;
             let gi = (it / ntiles) % g.groups;
@@ -674,73 +755,31 @@ fn conv_bwd_weight_f32(g: &Geom, x: &[f32], dy: &[f32]) -> Vec<f32> {
                 r1: ((ti + 1) * rpt).min(rows),
             };
             let pt = t.cols(ow);
-            colt.resize(nkb * pt * NR, 0.0);
-            let xg = &xcl[(n * g.groups + gi) * isz * cin_g..][..isz * cin_g];
-            for p in 0..pt {
-                let r = t.r0 + p / ow;
-                let ox = p % ow;
-                let (oz, oy) = (r / oh, r % oh);
-                let mut k = 0;
-                for kz in 0..kd {
-                    let iz = tap(oz, sd, kz, pd, id);
-                    for ky in 0..kh {
-                        let iy = tap(oy, sh, ky, ph, ih);
-                        for kx in 0..kw {
-                            let ix = tap(ox, sw, kx, pw, iw);
-                            let src = match (iz, iy, ix) {
-                                (Some(a), Some(b), Some(c)) => {
-                                    Some(&xg[((a * ih + b) * iw + c) * cin_g..][..cin_g])
-                                }
-                                _ => None,
-                            };
-                            let mut done = 0;
-                            while done < cin_g {
-                                let (kb, j) = ((k + done) / NR, (k + done) % NR);
-                                let len = (NR - j).min(cin_g - done);
-                                let d = &mut colt[(kb * pt + p) * NR + j..][..len];
-                                match src {
-                                    Some(s) => d.copy_from_slice(&s[done..done + len]),
-                                    None => d.fill(0.0),
-                                }
-                                done += len;
-                            }
-                            k += cin_g;
-                        }
-                    }
+            dyt.resize(pt * cout_g, 0.0);
+            let dys = &dy[(n * g.cout + gi * cout_g) * osz + t.r0 * ow..];
+            for co in 0..cout_g {
+                for (p, &v) in dys[co * osz..][..pt].iter().enumerate() {
+                    dyt[p * cout_g + co] = v;
                 }
             }
-            let pa = micro::pack_a(
-                &dy[(n * g.cout + gi * cout_g) * osz + t.r0 * ow..],
-                cout_g,
-                pt,
-                osz,
-                1,
-            );
             let c = Mat {
-                ptr: dw[gi * cout_g * kc..].as_mut_ptr(),
-                ld: kc,
+                ptr: acc[gi * kc * cout_g..].as_mut_ptr(),
+                ld: cout_g,
             };
-            // SAFETY: fast path enabled; colt holds nkb panels of pt x NR; dw holds cout_g x kc.
-            unsafe {
-                micro::gemm_packed(
-                    &pa,
-                    cout_g,
-                    pt,
-                    colt.as_ptr(),
-                    BLayout::Panels,
-                    &c,
-                    kc,
-                    true,
-                )
-            };
+            for r in t.r0..t.r1 {
+                let src = xp.data[xp.row_base(g, n, gi, r)..].as_ptr();
+                let b = dyt[(r - t.r0) * ow * cout_g..].as_ptr();
+                // SAFETY: fast path enabled; tap rows of ow values lie inside the padded input,
+                // dyt holds ow x cout_g for this row, acc holds kc x cout_g.
+                unsafe { micro::gemm_at(kc, ow, src, &offs, b, cout_g, &c, cout_g, true) };
+            }
         }
     });
-    // [co][tap][ci] -> [co][ci][tap]
-    let mut dw = vec![0.0f32; dwp.len()];
-    for co in 0..g.cout {
-        for tp in 0..kvol {
-            for ci in 0..cin_g {
-                dw[(co * cin_g + ci) * kvol + tp] = dwp[(co * kvol + tp) * cin_g + ci];
+    let mut dw = vec![0.0f32; g.cout * kc];
+    for gi in 0..g.groups {
+        for k in 0..kc {
+            for co in 0..cout_g {
+                dw[(gi * cout_g + co) * kc + k] = dwt[(gi * kc + k) * cout_g + co];
             }
         }
     }

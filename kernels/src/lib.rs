@@ -10,6 +10,9 @@
 mod engine;
 mod micro;
 mod ops;
+mod pointwise;
+
+pub use pointwise::{mse_loss, relu};
 
 use candle_core::{bail, Result, Tensor};
 use ops::ConvCfg;
@@ -180,13 +183,37 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) -> Re
     if !x.device().is_cpu() {
         return candle_conv2d(x, w, b, p);
     }
+    ops::fwd_t(cfg2(p), x, w, b)
+}
+
+/// [`conv2d`] followed by a ReLU, as one differentiable op (CPU only). Cheaper than
+/// `relu(conv2d(..))` in training because candle keeps one gradient buffer per graph node.
+pub fn conv2d_relu(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) -> Result<Tensor> {
+    check_rank(x, 4, "conv2d input")?;
+    check_rank(w, 4, "conv2d weight")?;
+    ops::fwd_act(cfg2(p), x, w, b, true)
+}
+
+/// [`conv3d`] followed by a ReLU, as one differentiable op (CPU only).
+pub fn conv3d_relu(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: Conv3dParams) -> Result<Tensor> {
+    check_rank(x, 5, "conv3d input")?;
+    check_rank(w, 5, "conv3d weight")?;
     let cfg = ConvCfg {
+        s: p.stride,
+        p: p.padding,
+        groups: p.groups,
+        rank: 5,
+    };
+    ops::fwd_act(cfg, x, w, b, true)
+}
+
+fn cfg2(p: Conv2dParams) -> ConvCfg {
+    ConvCfg {
         s: [1, p.stride[0], p.stride[1]],
         p: [0, p.padding[0], p.padding[1]],
         groups: p.groups,
         rank: 4,
-    };
-    ops::fwd_t(cfg, x, w, b)
+    }
 }
 
 /// candle's own path for devices these kernels do not cover.
@@ -289,42 +316,3 @@ pub fn conv_flops(x_dims: &[usize], w_dims: &[usize], y_dims: &[usize]) -> f64 {
     2.0 * n * outs * per_out
 }
 
-/// Throughput probes for tuning (not a stable API).
-#[doc(hidden)]
-pub mod probe {
-    use std::time::Instant;
-
-    /// Single-thread GFLOP/s of the AVX-512 kernel for `C[m x n] = A[m x k] B[k x n]`, or
-    /// `None` where it is unavailable.
-    pub fn micro_gflops(m: usize, n: usize, k: usize) -> Option<f64> {
-        if !crate::micro::enabled() {
-            return None;
-        }
-        let a = vec![0.5f32; m * k];
-        let b = vec![0.25f32; k * n];
-        let mut c = vec![0f32; m * n];
-        let pa = crate::micro::pack_a(&a, m, k, k, 1);
-        let reps = (4e9 / (2.0 * (m * n * k) as f64)).max(1.0) as usize;
-        let t = Instant::now();
-        for _ in 0..reps {
-            let cm = crate::micro::Mat {
-                ptr: c.as_mut_ptr(),
-                ld: n,
-            };
-            // SAFETY: enabled() checked; all buffers match the shapes.
-            unsafe {
-                crate::micro::gemm_packed(
-                    &pa,
-                    m,
-                    k,
-                    b.as_ptr(),
-                    crate::micro::BLayout::Panels,
-                    &cm,
-                    n,
-                    false,
-                )
-            };
-        }
-        Some(2.0 * (m * n * k * reps) as f64 / t.elapsed().as_secs_f64() / 1e9)
-    }
-}

@@ -126,7 +126,19 @@ fn contig(t: &Tensor) -> Result<Tensor> {
 
 /// `y = conv(x, w) + b`.
 pub(crate) fn fwd_t(cfg: ConvCfg, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    let op = ConvFwd { cfg };
+    fwd_act(cfg, x, w, b, false)
+}
+
+/// `y = conv(x, w) + b`, followed by a ReLU when `relu` is set: one graph node instead of two
+/// saves candle's per-node gradient bookkeeping (a zeroed buffer and an add per node).
+pub(crate) fn fwd_act(
+    cfg: ConvCfg,
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    relu: bool,
+) -> Result<Tensor> {
+    let op = ConvFwd { cfg, relu };
     match b {
         None => contig(x)?.apply_op2(&contig(w)?, op),
         Some(b) => contig(x)?.apply_op3(&contig(w)?, &contig(b)?, op),
@@ -173,6 +185,7 @@ type Arg<'a> = (&'a CpuStorage, &'a Layout);
 
 struct ConvFwd {
     cfg: ConvCfg,
+    relu: bool,
 }
 
 impl ConvFwd {
@@ -204,8 +217,24 @@ impl ConvFwd {
                 bs,
             ))
         }
-        let st = dispatch!(x.0, go, &g, x, w, b);
+        let mut st = dispatch!(x.0, go, &g, x, w, b);
+        if self.relu {
+            match &mut st {
+                CpuStorage::F32(v) => crate::pointwise::relu_in_place(v),
+                CpuStorage::F64(v) => crate::pointwise::relu_in_place(v),
+                _ => unreachable!("dispatch only yields f32/f64"),
+            }
+        }
         Ok((st, out_shape(r, g.n, g.cout, g.o)))
+    }
+
+    /// The upstream gradient with the fused ReLU's mask applied.
+    fn masked(&self, res: &Tensor, gr: &Tensor) -> Result<Tensor> {
+        if self.relu {
+            crate::pointwise::relu_grad(gr, res)
+        } else {
+            Ok(gr.clone())
+        }
     }
 
     fn grads(
@@ -246,10 +275,10 @@ impl CustomOp2 for ConvFwd {
         &self,
         x: &Tensor,
         w: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         gr: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        self.grads(x, w, gr)
+        self.grads(x, w, &self.masked(res, gr)?)
     }
 }
 
@@ -273,9 +302,10 @@ impl CustomOp3 for ConvFwd {
         x: &Tensor,
         w: &Tensor,
         b: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         gr: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let gr = &self.masked(res, gr)?;
         let (dx, dw) = self.grads(x, w, gr)?;
         let db = if b.track_op() {
             Some(bias_t(self.cfg.rank, gr)?)

@@ -257,6 +257,7 @@ fn check_transposed(
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 fn case2(
     n: usize,
     cin: usize,
@@ -531,5 +532,91 @@ fn gradients_pass_finite_differences_f64() -> Result<()> {
         Some([0, 1, 1]),
         96,
     )?;
+    Ok(())
+}
+
+#[test]
+fn relu_and_mse_match_candle_and_finite_differences() -> Result<()> {
+    use cbem_kernels::{mse_loss, relu};
+    let dev = Device::Cpu;
+    let mut rng = Rng(123);
+    let x = Tensor::from_vec(rng.vec(2 * 3 * 70_001), (2, 3, 70_001), &dev)?;
+    let t = Tensor::from_vec(rng.vec(2 * 3 * 70_001), (2, 3, 70_001), &dev)?;
+    let (xf, tf) = (x.to_dtype(DType::F32)?, t.to_dtype(DType::F32)?);
+    assert_close("relu", &vals(&relu(&xf)?)?, &vals(&xf.relu()?)?, 0.0);
+    let want = (&xf - &tf)?.sqr()?.mean_all()?.to_scalar::<f32>()? as f64;
+    let got = mse_loss(&xf, &tf)?.to_scalar::<f32>()? as f64;
+    assert!((got - want).abs() <= 1e-5 * want, "mse {got} vs {want}");
+    // Gradients against candle's own ops, f64.
+    let (xv, tv) = (Var::from_tensor(&x)?, Var::from_tensor(&t)?);
+    let ours = mse_loss(&relu(xv.as_tensor())?, tv.as_tensor())?.backward()?;
+    let theirs = (xv.as_tensor().relu()? - tv.as_tensor())?
+        .sqr()?
+        .mean_all()?
+        .backward()?;
+    for v in [&xv, &tv] {
+        let a = vals(ours.get(v).expect("grad"))?;
+        let b = vals(theirs.get(v).expect("grad"))?;
+        assert_close("relu/mse grad", &a, &b, 1e-12);
+    }
+    // Finite differences on a tiny case (away from the ReLU kink).
+    let xs: Vec<f64> = rng.vec(7).iter().map(|v| v + v.signum() * 0.1).collect();
+    let ts = rng.vec(7);
+    let tt = Tensor::new(ts.as_slice(), &dev)?;
+    let f = |v: &[f64]| -> Result<f64> {
+        mse_loss(&relu(&Tensor::new(v, &dev)?)?, &tt)?.to_scalar::<f64>()
+    };
+    let xv = Var::new(xs.as_slice(), &dev)?;
+    let an = vals(
+        mse_loss(&relu(xv.as_tensor())?, &tt)?
+            .backward()?
+            .get(&xv)
+            .expect("grad"),
+    )?;
+    assert_close("relu/mse fd", &an, &fd(&xs, 1e-6, f)?, 1e-6);
+    Ok(())
+}
+
+#[test]
+fn fused_conv_relu_matches_conv_then_relu() -> Result<()> {
+    use cbem_kernels::{conv2d_relu, conv3d_relu, relu};
+    let dev = Device::Cpu;
+    let mut rng = Rng(321);
+    for dt in [DType::F32, DType::F64] {
+        let tol = if dt == DType::F32 { 1e-5 } else { 1e-12 };
+        let x = var(&rng.vec(2 * 5 * 13 * 17), [2, 5, 1, 13, 17], 4, dt)?;
+        let w = var(&rng.vec(4 * 5 * 9), [4, 5, 1, 3, 3], 4, dt)?;
+        let b = Var::from_tensor(&Tensor::new(rng.vec(4).as_slice(), &dev)?.to_dtype(dt)?)?;
+        let r = tensor(&rng.vec(2 * 4 * 7 * 9), [2, 4, 1, 7, 9], 4, dt)?;
+        let p = Conv2dParams::new(2, 1);
+        let (xt, wt, bt) = (x.as_tensor(), w.as_tensor(), b.as_tensor());
+        let fused = conv2d_relu(xt, wt, Some(bt), p)?;
+        let plain = relu(&conv2d(xt, wt, Some(bt), p)?)?;
+        assert_close("conv2d_relu y", &vals(&fused)?, &vals(&plain)?, tol);
+        let gf = fused.mul(&r)?.sum_all()?.backward()?;
+        let gp = plain.mul(&r)?.sum_all()?.backward()?;
+        for v in [&x, &w, &b] {
+            let (a, c) = (
+                vals(gf.get(v).expect("grad"))?,
+                vals(gp.get(v).expect("grad"))?,
+            );
+            assert_close("conv2d_relu grad", &a, &c, tol);
+        }
+    }
+    let x = var(&rng.vec(2 * 3 * 5 * 6 * 7), [2, 3, 5, 6, 7], 5, DType::F32)?;
+    let w = var(&rng.vec(4 * 3 * 27), [4, 3, 3, 3, 3], 5, DType::F32)?;
+    let p = Conv3dParams::new(1, 1);
+    let fused = conv3d_relu(x.as_tensor(), w.as_tensor(), None, p)?;
+    let plain = relu(&conv3d(x.as_tensor(), w.as_tensor(), None, p)?)?;
+    assert_close("conv3d_relu y", &vals(&fused)?, &vals(&plain)?, 1e-6);
+    let gf = fused.sqr()?.sum_all()?.backward()?;
+    let gp = plain.sqr()?.sum_all()?.backward()?;
+    for v in [&x, &w] {
+        let (a, c) = (
+            vals(gf.get(v).expect("grad"))?,
+            vals(gp.get(v).expect("grad"))?,
+        );
+        assert_close("conv3d_relu grad", &a, &c, 1e-5);
+    }
     Ok(())
 }

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The main job on an embedded default: set up, synthesise a small VHR-like data set, train the
+# tiny preset without ground truth, export it to ONNX, and evaluate it with the onnxruntime runner
+# on held-out pairs next to a constant-zero prediction. Everything lands in runs/quickstart/.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+OUT="${QUICKSTART_OUT:-runs/quickstart}"
+start=$(date +%s)
+bash scripts/setup-ort.sh
+cargo build --release --locked -p cbem -p cbem-runner
+CBEM=target/release/cbem
+RUN=target/release/cbem-run
+rm -rf "$OUT"
+mkdir -p "$OUT"
+"$CBEM" synth --out "$OUT/data/train" --pairs 24 --size 256 --seed 1 --domain city-a
+"$CBEM" synth --out "$OUT/data/test" --pairs 6 --size 256 --seed 1001 --domain city-a
+"$CBEM" train --data "$OUT/data/train" --preset tiny --out "$OUT/run"
+"$CBEM" export --run "$OUT/run" --out "$OUT/model"
+echo "== onnxruntime runner on 6 held-out pairs =="
+"$RUN" eval --model "$OUT/model" --data "$OUT/data/test" --format us3d
+"$RUN" --json eval --model "$OUT/model" --data "$OUT/data/test" --format us3d > "$OUT/eval.json"
+echo "== reference: constant zero disparity on the same pairs =="
+"$CBEM" baseline --data "$OUT/data/test" --format us3d --dmax 32
+"$CBEM" baseline --data "$OUT/data/test" --format us3d --dmax 32 --json > "$OUT/zero.json"
+first=$(ls "$OUT"/data/test/*_LEFT_RGB.tif | head -n 1)
+"$RUN" infer --model "$OUT/model" --left "$first" --right "${first/_LEFT_RGB/_RIGHT_RGB}" \
+    --out "$OUT/disparity.tif" --preview "$OUT/disparity.png"
+python3 - "$OUT/eval.json" "$OUT/zero.json" <<'PY'
+import json, sys
+model = json.load(open(sys.argv[1]))
+zero = json.load(open(sys.argv[2]))
+def epe(doc):
+    for key in ("pooled", "metrics"):
+        if key in doc and isinstance(doc[key], dict) and "epe" in doc[key]:
+            return doc[key]["epe"]
+    if "report" in doc:
+        return epe(doc["report"])
+    raise SystemExit("cannot find pooled EPE in the JSON report")
+m, z = epe(model), epe(zero)
+print(f"tiny model EPE {m:.3f} px vs constant-zero EPE {z:.3f} px: ratio {m / z:.2f} (goal < 0.5)")
+PY
+echo "outputs in $OUT (curves: $OUT/run/curves.png, preview: $OUT/disparity.png); $(( $(date +%s) - start ))s in all"
