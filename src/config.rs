@@ -85,7 +85,7 @@ impl ModelConfig {
     /// Checks the configuration for values the model cannot build with.
     pub fn validate(&self) -> Result<()> {
         let c8 = self.feat_channels[2];
-        if self.groups == 0 || c8 % self.groups != 0 {
+        if self.groups == 0 || !c8.is_multiple_of(self.groups) {
             return Err(Error::Invalid(format!(
                 "groups ({}) must divide the 1/8 feature width ({c8})",
                 self.groups

@@ -131,10 +131,16 @@ pub fn unsupervised(
         });
         n += 1;
     }
-    let ap = (ap_total.ok_or_else(|| candle_core::Error::Msg("image too small for the loss".into()))? / n as f64)?;
+    let ap = (ap_total
+        .ok_or_else(|| candle_core::Error::Msg("image too small for the loss".into()))?
+        / n as f64)?;
     let sm = smoothness(disp, left, dmax, cfg.edge_alpha)?;
     let total = ((&ap * cfg.w_ap as f64)? + (&sm * cfg.w_sm as f64)?)?;
-    Ok(LossParts { appearance: ap.to_scalar::<f32>()?, smoothness: sm.to_scalar::<f32>()?, total })
+    Ok(LossParts {
+        appearance: ap.to_scalar::<f32>()?,
+        smoothness: sm.to_scalar::<f32>()?,
+        total,
+    })
 }
 
 #[cfg(test)]

@@ -83,6 +83,9 @@ enum Cmd {
         /// Override the disparity range [-dmax, dmax) (multiple of 8).
         #[arg(long)]
         dmax: Option<f32>,
+        /// Stop at the first checkpoint once this many steps are done (continue with --resume).
+        #[arg(long)]
+        stop_after: Option<usize>,
         /// Hide the progress bar.
         #[arg(long)]
         quiet: bool,
@@ -181,6 +184,7 @@ fn run(cli: Cli) -> Result<()> {
             lr,
             seed,
             dmax,
+            stop_after,
             quiet,
         } => {
             let mut rc = if resume && out.join(cbem::train::files::CONFIG).is_file() {
@@ -224,19 +228,25 @@ fn run(cli: Cli) -> Result<()> {
             let prov = serde_json::json!({"command": argv.join(" "), "threads": candle_core::utils::get_num_threads()});
             cbem::fsutil::write_atomic(&out.join("provenance.json"), prov.to_string().as_bytes())?;
             let t = Instant::now();
-            let w = cbem::train::train(
-                &rc,
-                &TrainOptions {
-                    out: out.clone(),
-                    resume,
-                    progress: !quiet,
-                },
-            )?;
+            let opts = TrainOptions {
+                out: out.clone(),
+                resume,
+                progress: !quiet,
+                stop_at: stop_after,
+            };
+            let sum = cbem::train::train(&rc, &opts)?;
+            let state = if sum.finished {
+                "finished"
+            } else {
+                "stopped (continue with --resume)"
+            };
             println!(
-                "trained {} steps in {:.1}s; weights {}",
+                "{state}: {}/{} steps, {:.1}s this session, {:.1}s in all; weights {}",
+                sum.steps_done,
                 rc.train.steps,
                 t.elapsed().as_secs_f64(),
-                w.display()
+                sum.train_secs,
+                sum.weights.display()
             );
         }
         Cmd::Export { run, out, name } => {
@@ -250,7 +260,13 @@ fn run(cli: Cli) -> Result<()> {
                 &m.core.sha256[..16]
             );
         }
-        Cmd::Bench { presets, crop, batch, iters, infer } => {
+        Cmd::Bench {
+            presets,
+            crop,
+            batch,
+            iters,
+            infer,
+        } => {
             println!("threads: {}", candle_core::utils::get_num_threads());
             for p in presets.split(',') {
                 let t = cbem::bench::train_step(p, crop, batch, iters)?;
@@ -260,7 +276,10 @@ fn run(cli: Cli) -> Result<()> {
                 );
                 if let Some(sides) = &infer {
                     for s in sides.split(',') {
-                        let side: usize = s.trim().parse().with_context(|| format!("bad side {s:?}"))?;
+                        let side: usize = s
+                            .trim()
+                            .parse()
+                            .with_context(|| format!("bad side {s:?}"))?;
                         let (secs, rss) = cbem::bench::inference(p, side, iters.min(3))?;
                         println!("candle inference {p:>6} {side}x{side}: {secs:.3}s, peak RSS so far {:.0} MiB", rss.unwrap_or(f64::NAN));
                     }
@@ -298,7 +317,20 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
+/// Keeps freed tensor buffers in the heap instead of returning them to the OS: candle allocates
+/// and frees many multi-MB buffers per step, and glibc's defaults turn each into fresh page faults
+/// (about a tenth of a training step here).
+fn tune_malloc() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator thresholds; called before any other thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 fn main() -> ExitCode {
+    tune_malloc();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -34,7 +34,13 @@ impl FeatureNet {
         let fuse8 = act(nn::conv2d(vb.pp("fuse8"), 2 * c[2], c[2], 3, 1)?);
         let gwc = nn::conv2d(vb.pp("gwc"), c[2], c[2], 3, 1)?;
         let concat = nn::conv2d(vb.pp("concat"), c[2], cfg.concat_channels, 1, 1)?;
-        Ok(FeatureNet { enc, up16, fuse8, gwc, concat })
+        Ok(FeatureNet {
+            enc,
+            up16,
+            fuse8,
+            gwc,
+            concat,
+        })
     }
 
     /// Standardised image [B, 1, H, W] -> (group-correlation features, concatenation features)

@@ -11,13 +11,25 @@ use cbem_export::{Attr, GraphBuilder};
 /// of the model. It runs the project's CPU kernels (`cbem-kernels`: implicit GEMM forward and
 /// GEMM-class gradients as candle custom ops), many times faster than candle's own conv2d and
 /// its naive transposed-conv backward on the model's layer shapes.
-pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, stride: usize, pad: usize) -> Result<Tensor> {
+pub fn conv2d(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+) -> Result<Tensor> {
     cbem_kernels::conv2d(x, w, b, cbem_kernels::Conv2dParams::new(stride, pad))
 }
 
 /// 3-D convolution, NCDHW, zero padding in all three dimensions, optional bias, through the
 /// project's kernels (candle 0.11 has no conv3d; SPEC §8).
-pub fn conv3d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, stride: usize, pad: usize) -> Result<Tensor> {
+pub fn conv3d(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+) -> Result<Tensor> {
     cbem_kernels::conv3d(x, w, b, cbem_kernels::Conv3dParams::new(stride, pad))
 }
 
@@ -367,13 +379,25 @@ mod tests {
     #[test]
     fn conv2d_matches_candle_for_strides_and_odd_sizes() {
         let dev = Device::Cpu;
-        for (stride, pad, k, h, w) in [(1usize, 1usize, 3usize, 13usize, 17usize), (2, 1, 3, 13, 17), (2, 1, 3, 16, 12), (1, 0, 1, 5, 7)] {
+        for (stride, pad, k, h, w) in [
+            (1usize, 1usize, 3usize, 13usize, 17usize),
+            (2, 1, 3, 13, 17),
+            (2, 1, 3, 16, 12),
+            (1, 0, 1, 5, 7),
+        ] {
             let x = Tensor::randn(0f32, 1., (2, 5, h, w), &dev).unwrap();
             let wt = Tensor::randn(0f32, 1., (4, 5, k, k), &dev).unwrap();
             let want = x.conv2d(&wt, pad, stride, 1, 1).unwrap();
             let got = conv2d(&x, &wt, None, stride, pad).unwrap();
             assert_eq!(got.dims(), want.dims());
-            let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let diff = (got - want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             // sums of 45 unit-normal products: 1e-4 absolute is ~1e-6 relative
             assert!(diff < 1e-4, "stride {stride} k {k}: {diff}");
         }
@@ -385,11 +409,31 @@ mod tests {
         let x = Var::from_tensor(&Tensor::randn(0f64, 1., (1, 2, 5, 6), &dev).unwrap()).unwrap();
         let w = Var::from_tensor(&Tensor::randn(0f64, 1., (3, 2, 3, 3), &dev).unwrap()).unwrap();
         let target = Tensor::randn(0f64, 1., (1, 3, 3, 3), &dev).unwrap();
-        let f = |x: &Tensor, w: &Tensor| conv2d(x, w, None, 2, 1).unwrap().mul(&target).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
-        let y = conv2d(x.as_tensor(), w.as_tensor(), None, 2, 1).unwrap().mul(&target).unwrap().sum_all().unwrap();
+        let f = |x: &Tensor, w: &Tensor| {
+            conv2d(x, w, None, 2, 1)
+                .unwrap()
+                .mul(&target)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
+        let y = conv2d(x.as_tensor(), w.as_tensor(), None, 2, 1)
+            .unwrap()
+            .mul(&target)
+            .unwrap()
+            .sum_all()
+            .unwrap();
         let g = y.backward().unwrap();
         for (var, other_is_x) in [(&x, false), (&w, true)] {
-            let grad: Vec<f64> = g.get(var).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let grad: Vec<f64> = g
+                .get(var)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
             let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
             for i in [0usize, 7, base.len() - 1] {
                 let eps = 1e-6;
@@ -397,10 +441,18 @@ mod tests {
                     let mut v = base.clone();
                     v[i] += e;
                     let t = Tensor::from_vec(v, var.shape(), &dev).unwrap();
-                    if other_is_x { f(x.as_tensor(), &t) } else { f(&t, w.as_tensor()) }
+                    if other_is_x {
+                        f(x.as_tensor(), &t)
+                    } else {
+                        f(&t, w.as_tensor())
+                    }
                 };
                 let fd = (bump(eps) - bump(-eps)) / (2.0 * eps);
-                assert!((fd - grad[i]).abs() < 1e-6 * (1.0 + fd.abs()), "fd {fd} vs {}", grad[i]);
+                assert!(
+                    (fd - grad[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "fd {fd} vs {}",
+                    grad[i]
+                );
             }
         }
     }

@@ -339,6 +339,22 @@ pub struct TrainOptions {
     pub resume: bool,
     /// Show a progress bar.
     pub progress: bool,
+    /// Stop at the first checkpoint at or after this many steps (train in sessions; continue with
+    /// `resume`). `None` trains to the end.
+    pub stop_at: Option<usize>,
+}
+
+/// What a call of [`train`] achieved.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    /// Steps completed in the run so far.
+    pub steps_done: usize,
+    /// Whether the schedule is complete (final weights written).
+    pub finished: bool,
+    /// The final weights, or the newest checkpoint's when stopped early.
+    pub weights: PathBuf,
+    /// Training seconds over all sessions of the run.
+    pub train_secs: f64,
 }
 
 /// Builds the model and its variables from a configuration.
@@ -365,10 +381,32 @@ pub fn load_run(run: &Path) -> Result<(RunConfig, VarMap, CoreModel)> {
     Ok((rc, vm, model))
 }
 
-/// Trains the core model; returns the path of the final weights.
-pub fn train(rc: &RunConfig, opts: &TrainOptions) -> Result<PathBuf> {
+/// Keeps the log lines of steps up to `step`: a run killed after its last checkpoint logged steps
+/// that the resumed run repeats.
+fn truncate_log(path: &Path, step: usize) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s as usize <= step)
+        })
+        .collect();
+    let mut out = kept.join("\n");
+    if !out.is_empty() {
+        out.push('\n');
+    }
+    fsutil::write_atomic(path, out.as_bytes())
+}
+
+/// Trains the core model (or continues it with `opts.resume`).
+pub fn train(rc: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let tc = &rc.train;
-    if tc.crop % ModelConfig::SIZE_MULTIPLE != 0 {
+    if !tc.crop.is_multiple_of(ModelConfig::SIZE_MULTIPLE) {
         return Err(Error::Invalid(format!(
             "crop {} must be a multiple of {}",
             tc.crop,
@@ -413,6 +451,7 @@ pub fn train(rc: &RunConfig, opts: &TrainOptions) -> Result<PathBuf> {
         adam.load_state(&opts.out.join(&latest.optim))?;
         start = latest.step;
         train_secs = latest.train_secs;
+        truncate_log(&opts.out.join(files::LOG), start)?;
     } else {
         if latest_path.is_file() {
             return Err(Error::Invalid(format!(
@@ -491,12 +530,27 @@ pub fn train(rc: &RunConfig, opts: &TrainOptions) -> Result<PathBuf> {
                 ));
             }
             let _ = plot::plot_log(&opts.out.join(files::LOG), &opts.out.join(files::CURVES));
+            if done < tc.steps && opts.stop_at.is_some_and(|s| done >= s) {
+                bar.finish_and_clear();
+                let latest: Latest = read_json(&latest_path)?;
+                return Ok(TrainSummary {
+                    steps_done: done,
+                    finished: false,
+                    weights: opts.out.join(latest.weights),
+                    train_secs,
+                });
+            }
         }
     }
     bar.finish_and_clear();
     let final_w = opts.out.join(files::WEIGHTS);
     save_tensors(&final_w, &var_tensors(&vm))?;
-    Ok(final_w)
+    Ok(TrainSummary {
+        steps_done: tc.steps,
+        finished: true,
+        weights: final_w,
+        train_secs,
+    })
 }
 
 fn var_tensors(vm: &VarMap) -> HashMap<String, Tensor> {

@@ -117,7 +117,6 @@ fn value_info(name: &str, elem: DataType, dims: &[Dim]) -> ValueInfoProto {
             denotation: String::new(),
         }),
         doc_string: String::new(),
-        ..Default::default()
     }
 }
 
@@ -137,7 +136,10 @@ pub struct GraphBuilder {
 impl GraphBuilder {
     /// A new, empty graph.
     pub fn new(name: &str) -> Self {
-        GraphBuilder { name: name.to_string(), ..Default::default() }
+        GraphBuilder {
+            name: name.to_string(),
+            ..Default::default()
+        }
     }
 
     /// Declares a float32 graph input and returns its value name.
@@ -252,7 +254,10 @@ impl GraphBuilder {
     pub fn finish(self, producer_version: &str) -> ModelProto {
         ModelProto {
             ir_version: IR_VERSION,
-            opset_import: vec![OperatorSetIdProto { domain: String::new(), version: OPSET }],
+            opset_import: vec![OperatorSetIdProto {
+                domain: String::new(),
+                version: OPSET,
+            }],
             producer_name: "cbem-stereo".to_string(),
             producer_version: producer_version.to_string(),
             graph: Some(GraphProto {
@@ -303,12 +308,20 @@ impl GraphBuilder {
     }
     /// Mean over `axes`, keeping dimensions.
     pub fn reduce_mean(&mut self, x: &str, axes: &[i64]) -> String {
-        self.node("ReduceMean", &[x], vec![Attr::Ints("axes", axes.to_vec()), Attr::Int("keepdims", 1)])
+        self.node(
+            "ReduceMean",
+            &[x],
+            vec![Attr::Ints("axes", axes.to_vec()), Attr::Int("keepdims", 1)],
+        )
     }
     /// Sum over `axes` (opset 13+: axes as an input), keeping dimensions or not.
     pub fn reduce_sum(&mut self, x: &str, axes: &[i64], keepdims: bool) -> String {
         let a = self.const_i64(axes);
-        self.node("ReduceSum", &[x, &a], vec![Attr::Int("keepdims", keepdims as i64)])
+        self.node(
+            "ReduceSum",
+            &[x, &a],
+            vec![Attr::Int("keepdims", keepdims as i64)],
+        )
     }
     /// Concatenation along `axis`.
     pub fn concat(&mut self, xs: &[&str], axis: i64) -> String {
@@ -355,7 +368,10 @@ mod tests {
         let bytes = encode(&model);
         let back = ModelProto::decode(bytes.as_slice()).unwrap();
         let mut inputs = std::collections::HashMap::new();
-        inputs.insert("x".to_string(), Tensor::new(&[[1f32, 1., 2.]], &Device::Cpu).unwrap());
+        inputs.insert(
+            "x".to_string(),
+            Tensor::new(&[[1f32, 1., 2.]], &Device::Cpu).unwrap(),
+        );
         let out = candle_onnx::simple_eval(&back, inputs).unwrap();
         let y: Vec<Vec<f32>> = out["y"].to_vec2().unwrap();
         assert_eq!(y, vec![vec![2.0, 3.0, 7.0]]);

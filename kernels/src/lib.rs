@@ -315,4 +315,3 @@ pub fn conv_flops(x_dims: &[usize], w_dims: &[usize], y_dims: &[usize]) -> f64 {
     let outs: f64 = y_dims[1..].iter().product::<usize>() as f64;
     2.0 * n * outs * per_out
 }
-

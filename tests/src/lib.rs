@@ -10,8 +10,15 @@ use std::path::Path;
 /// and the right view of it shifted by `shift` px (left(x) = right(x - shift)).
 pub fn textured_pair(w: usize, h: usize, shift: f32) -> (Plane, Plane) {
     let f = |x: f32, y: f32| {
-        let blocks = if ((x / 9.0).floor() as i64 + (y / 7.0).floor() as i64) % 2 == 0 { 0.15 } else { 0.0 };
-        (0.45 + 0.2 * (0.37 * x).sin() * (0.21 * y).cos() + 0.1 * (0.11 * x + 0.17 * y).sin() + blocks)
+        let blocks = if ((x / 9.0).floor() as i64 + (y / 7.0).floor() as i64) % 2 == 0 {
+            0.15
+        } else {
+            0.0
+        };
+        (0.45
+            + 0.2 * (0.37 * x).sin() * (0.21 * y).cos()
+            + 0.1 * (0.11 * x + 0.17 * y).sin()
+            + blocks)
             .clamp(0.0, 1.0)
     };
     let mut l = Vec::with_capacity(w * h);
@@ -38,7 +45,10 @@ pub fn write_untrained_run(run: &Path, preset: &str, seed: u64) -> anyhow::Resul
     let (vm, _) = build_model(&rc.model)?;
     seeded_init(&vm, seed)?;
     std::fs::write(run.join(files::CONFIG), serde_json::to_string_pretty(&rc)?)?;
-    let t: HashMap<_, _> = named_vars(&vm).into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
+    let t: HashMap<_, _> = named_vars(&vm)
+        .into_iter()
+        .map(|(k, v)| (k, v.as_tensor().clone()))
+        .collect();
     save_tensors(&run.join(files::WEIGHTS), &t)?;
     Ok(())
 }

@@ -6,11 +6,11 @@
 //! a +/-32 px range, so 1e-4 px leaves a 10x margin while still catching any real mismatch
 //! (a wrong padding, shift sign or resize mode shows up as >= 1e-2 px).
 
+use candle_core::Device;
 use cbem::model::CoreModel;
 use cbem::train::{load_run, plane_tensor, tensor_plane};
 use cbem_runner::model::Engine;
 use cbem_tests::{abs_diff, textured_pair, write_untrained_run};
-use candle_core::Device;
 
 const DISP_TOL: f32 = 1e-4;
 
@@ -20,10 +20,22 @@ fn ort_env() -> ort::environment::Environment {
     cbem_runner::ortlib::init(&lib).expect("onnxruntime init")
 }
 
-fn candle_forward(model: &CoreModel, l: &cbem::data::raster::Plane, r: &cbem::data::raster::Plane) -> (Vec<f32>, Vec<f32>) {
+fn candle_forward(
+    model: &CoreModel,
+    l: &cbem::data::raster::Plane,
+    r: &cbem::data::raster::Plane,
+) -> (Vec<f32>, Vec<f32>) {
     let dev = Device::Cpu;
-    let out = model.forward(&plane_tensor(l, &dev).unwrap(), &plane_tensor(r, &dev).unwrap()).unwrap();
-    (tensor_plane(&out.disp).unwrap().data, tensor_plane(&out.sigma).unwrap().data)
+    let out = model
+        .forward(
+            &plane_tensor(l, &dev).unwrap(),
+            &plane_tensor(r, &dev).unwrap(),
+        )
+        .unwrap();
+    (
+        tensor_plane(&out.disp).unwrap().data,
+        tensor_plane(&out.sigma).unwrap().data,
+    )
 }
 
 #[test]
