@@ -31,12 +31,8 @@ import json, sys
 model = json.load(open(sys.argv[1]))
 zero = json.load(open(sys.argv[2]))
 def epe(doc):
-    for key in ("pooled", "metrics"):
-        if key in doc and isinstance(doc[key], dict) and "epe" in doc[key]:
-            return doc[key]["epe"]
-    if "report" in doc:
-        return epe(doc["report"])
-    raise SystemExit("cannot find pooled EPE in the JSON report")
+    # the runner nests its report under "metrics"; `cbem baseline` prints the report itself
+    return doc.get("metrics", doc)["pooled"]["epe"]
 m, z = epe(model), epe(zero)
 print(f"tiny model EPE {m:.3f} px vs constant-zero EPE {z:.3f} px: ratio {m / z:.2f} (goal < 0.5)")
 PY

@@ -21,6 +21,60 @@ pub struct ModelConfig {
     pub agg_blocks: usize,
     /// Largest |disparity| searched, in full-resolution pixels: the range is [-dmax, dmax).
     pub dmax: f32,
+    /// Stages of the cascade: 1 (stage 1 at 1/8 only, the original model) or 3 (plus the
+    /// refinement stages at 1/4 and 1/2). Absent in older config files, which means 1; not
+    /// written when 1, so single-stage configurations serialise exactly as before.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub stages: usize,
+    /// The refinement stages, coarse to fine (1/4, then 1/2): `stages - 1` entries.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub refine: Vec<RefineConfig>,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(v: &usize) -> bool {
+    *v == 1
+}
+
+/// One refinement stage of the cascade (SPEC §3): a per-pixel range around the previous stage's
+/// estimate, sampled by float hypotheses and scored by a small 3-D network with hourglasses.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RefineConfig {
+    /// Hypotheses per pixel, both ends included (N interior samples + 2).
+    pub hypotheses: usize,
+    /// Width of the stage's group-correlation feature head.
+    pub gwc_channels: usize,
+    /// Groups of the group-wise correlation.
+    pub groups: usize,
+    /// Channels of the concatenation features of each view.
+    pub concat_channels: usize,
+    /// Width of the 3-D aggregation network.
+    pub agg_channels: usize,
+    /// Number of 3-D hourglasses in the aggregation.
+    pub hourglasses: usize,
+}
+
+impl RefineConfig {
+    fn new(
+        hypotheses: usize,
+        gwc_channels: usize,
+        groups: usize,
+        concat_channels: usize,
+        agg_channels: usize,
+        hourglasses: usize,
+    ) -> Self {
+        RefineConfig {
+            hypotheses,
+            gwc_channels,
+            groups,
+            concat_channels,
+            agg_channels,
+            hourglasses,
+        }
+    }
 }
 
 impl ModelConfig {
@@ -31,8 +85,32 @@ impl ModelConfig {
     /// Negative slope of the LeakyReLU activations.
     pub const LEAKY: f32 = 0.1;
 
-    /// A named preset: `tiny` (tests, CI, the quick-start), `small` (the CPU default) or `paper`.
+    /// A named preset: `tiny` (tests, CI, the quick-start), `small` (the CPU default) or `paper`,
+    /// and their three-stage cascades `tiny3`, `small3` and `paper3` (the same stage 1 plus
+    /// refinement stages at 1/4 and 1/2).
     pub fn preset(name: &str) -> Result<Self> {
+        if let Some(base) = name.strip_suffix('3') {
+            let mut c = Self::preset(base)?;
+            c.preset = name.into();
+            c.stages = 3;
+            c.refine = match base {
+                // (hypotheses, gwc channels, groups, concat, aggregation width, hourglasses)
+                "tiny" => vec![
+                    RefineConfig::new(8, 16, 8, 4, 8, 1),
+                    RefineConfig::new(8, 8, 4, 2, 8, 1),
+                ],
+                "small" => vec![
+                    RefineConfig::new(12, 32, 16, 8, 16, 1),
+                    RefineConfig::new(8, 16, 8, 4, 8, 1),
+                ],
+                // SPEC §3: 16 then 12 hypotheses, 40 / 20 groups, 12 / 6 concat, width 32 / 16.
+                _ => vec![
+                    RefineConfig::new(16, 160, 40, 12, 32, 2),
+                    RefineConfig::new(12, 80, 20, 6, 16, 2),
+                ],
+            };
+            return Ok(c);
+        }
         let c = match name {
             "tiny" => ModelConfig {
                 preset: name.into(),
@@ -42,6 +120,8 @@ impl ModelConfig {
                 agg_channels: 12,
                 agg_blocks: 1,
                 dmax: 32.0,
+                stages: 1,
+                refine: vec![],
             },
             "small" => ModelConfig {
                 preset: name.into(),
@@ -51,6 +131,8 @@ impl ModelConfig {
                 agg_channels: 16,
                 agg_blocks: 2,
                 dmax: 64.0,
+                stages: 1,
+                refine: vec![],
             },
             "paper" => ModelConfig {
                 preset: name.into(),
@@ -61,10 +143,12 @@ impl ModelConfig {
                 agg_channels: 32,
                 agg_blocks: 2,
                 dmax: 128.0,
+                stages: 1,
+                refine: vec![],
             },
             other => {
                 return Err(Error::Invalid(format!(
-                    "unknown preset {other:?} (expected tiny, small or paper)"
+                    "unknown preset {other:?} (expected tiny, small, paper, tiny3, small3 or paper3)"
                 )))
             }
         };
@@ -98,7 +182,38 @@ impl ModelConfig {
                 Self::STAGE1_SCALE
             )));
         }
+        if self.stages != 1 && self.stages != 3 {
+            return Err(Error::Invalid(format!(
+                "stages ({}) must be 1 or 3",
+                self.stages
+            )));
+        }
+        if self.refine.len() != self.stages - 1 {
+            return Err(Error::Invalid(format!(
+                "{} stages need {} refinement entries, got {}",
+                self.stages,
+                self.stages - 1,
+                self.refine.len()
+            )));
+        }
+        for (i, r) in self.refine.iter().enumerate() {
+            if r.groups == 0 || !r.gwc_channels.is_multiple_of(r.groups) || r.hypotheses < 2 {
+                return Err(Error::Invalid(format!(
+                    "refinement stage {}: groups ({}) must divide gwc_channels ({}) and there \
+                     must be at least 2 hypotheses ({})",
+                    i + 2,
+                    r.groups,
+                    r.gwc_channels,
+                    r.hypotheses
+                )));
+            }
+        }
         Ok(())
+    }
+
+    /// Downsampling factor of every stage, coarse to fine (8, then 4 and 2 for the cascade).
+    pub fn stage_scales(&self) -> Vec<usize> {
+        (0..self.stages).map(|i| Self::STAGE1_SCALE >> i).collect()
     }
 }
 
@@ -113,6 +228,27 @@ pub struct LossConfig {
     pub w_sm: f32,
     /// Edge sensitivity: the smoothness weight is exp(-edge_alpha |grad I|).
     pub edge_alpha: f32,
+    /// Weight of the 7x7 soft census term (0: off, the single-stage presets' loss).
+    #[serde(default)]
+    pub w_census: f32,
+    /// Mask the photometric terms by forward-backward consistency (costs a second forward pass
+    /// on the flipped, swapped pair).
+    #[serde(default)]
+    pub occlusion: bool,
+    /// Squared-disparity consistency thresholds per stage, coarse to fine (full-resolution px^2).
+    #[serde(default = "default_tau")]
+    pub occ_tau: Vec<f32>,
+    /// Weight of each stage's loss, coarse to fine (CFNet-style); a single-stage model uses 1.
+    #[serde(default = "default_stage_weights")]
+    pub stage_weights: Vec<f32>,
+}
+
+fn default_tau() -> Vec<f32> {
+    vec![5.0, 2.0, 1.0]
+}
+
+fn default_stage_weights() -> Vec<f32> {
+    vec![0.5, 1.0, 2.0]
 }
 
 impl Default for LossConfig {
@@ -122,9 +258,17 @@ impl Default for LossConfig {
             w_ap: 1.0,
             w_sm: 0.1,
             edge_alpha: 10.0,
+            w_census: 0.0,
+            occlusion: false,
+            occ_tau: default_tau(),
+            stage_weights: default_stage_weights(),
         }
     }
 }
+
+/// Census weight of the cascade presets: the per-pixel census penalty (a Charbonnier of a soft
+/// Hamming sum over 49 taps) is roughly 20x the appearance term, so this puts the two on a par.
+pub const CASCADE_CENSUS_WEIGHT: f32 = 0.05;
 
 /// How training runs.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -150,8 +294,15 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
-    /// The training schedule that goes with a model preset.
+    /// The training schedule that goes with a model preset. A cascade preset (`tiny3`, ...) keeps
+    /// its base preset's schedule and adds the census term and the occlusion mask.
     pub fn preset(name: &str) -> Result<Self> {
+        if let Some(base) = name.strip_suffix('3') {
+            let mut t = Self::preset(base)?;
+            t.loss.w_census = CASCADE_CENSUS_WEIGHT;
+            t.loss.occlusion = true;
+            return Ok(t);
+        }
         let base = TrainConfig {
             crop: 128,
             batch: 4,
@@ -207,11 +358,29 @@ mod tests {
 
     #[test]
     fn presets_validate_and_unknown_is_an_error() {
-        for p in ["tiny", "small", "paper"] {
+        for p in ["tiny", "small", "paper", "tiny3", "small3", "paper3"] {
             ModelConfig::preset(p).unwrap().validate().unwrap();
             TrainConfig::preset(p).unwrap();
         }
         assert!(ModelConfig::preset("huge").is_err());
+    }
+
+    #[test]
+    fn old_configs_load_as_one_stage_and_serialise_unchanged() {
+        let c = ModelConfig::preset("tiny").unwrap();
+        let json = serde_json::to_string(&c).unwrap();
+        assert!(!json.contains("stages") && !json.contains("refine"), "{json}");
+        let back: ModelConfig = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.stages, 1);
+        assert_eq!(back, c);
+        let c3 = ModelConfig::preset("tiny3").unwrap();
+        let back3: ModelConfig =
+            serde_json::from_str(&serde_json::to_string(&c3).unwrap()).unwrap();
+        assert_eq!(back3, c3);
+        assert_eq!(c3.stage_scales(), vec![8, 4, 2]);
+        let old_loss = r#"{"alpha":0.85,"w_ap":1.0,"w_sm":0.1,"edge_alpha":10.0}"#;
+        let l: LossConfig = serde_json::from_str(old_loss).unwrap();
+        assert_eq!(l, LossConfig::default());
     }
 
     #[test]

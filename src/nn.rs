@@ -60,30 +60,86 @@ impl Conv2d {
     }
 }
 
-/// A 3-D convolution with bias, stride 1, "same" padding (kernel 3 or 1).
+/// A 3-D convolution with bias, "same" padding (kernel 3 or 1), stride 1 or 2.
 #[derive(Debug, Clone)]
 pub struct Conv3d {
     w: Tensor,
     b: Tensor,
     pad: usize,
+    stride: usize,
     path: String,
 }
 
-/// Builds a [`Conv3d`] under the VarBuilder path `vb`.
+/// Builds a stride-1 [`Conv3d`] under the VarBuilder path `vb`.
 pub fn conv3d(vb: VarBuilder, cin: usize, cout: usize, k: usize) -> Result<Conv3d> {
+    conv3d_strided(vb, cin, cout, k, 1)
+}
+
+/// Builds a [`Conv3d`] with a stride (2 halves D, H and W, the hourglass's way down).
+pub fn conv3d_strided(
+    vb: VarBuilder,
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+) -> Result<Conv3d> {
     let w = vb.get_with_hints((cout, cin, k, k, k), "weight", KAIMING)?;
     let b = vb.get_with_hints(cout, "bias", Init::Const(0.0))?;
     Ok(Conv3d {
         w,
         b,
         pad: k / 2,
+        stride,
         path: vb.prefix(),
     })
 }
 
 impl Module for Conv3d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        ops::conv3d(x, &self.w, Some(&self.b), 1, self.pad)
+        ops::conv3d(x, &self.w, Some(&self.b), self.stride, self.pad)
+    }
+}
+
+/// A 3x3x3 transposed 3-D convolution with bias that doubles D, H and W (stride 2, padding 1,
+/// output padding 1): the hourglass's way up.
+#[derive(Debug, Clone)]
+pub struct ConvTranspose3d {
+    w: Tensor,
+    b: Tensor,
+    path: String,
+}
+
+/// Builds a [`ConvTranspose3d`] under `vb`; the weight is [cin, cout, 3, 3, 3] (PyTorch/ONNX).
+pub fn conv_transpose3d(vb: VarBuilder, cin: usize, cout: usize) -> Result<ConvTranspose3d> {
+    let w = vb.get_with_hints((cin, cout, 3, 3, 3), "weight", KAIMING)?;
+    let b = vb.get_with_hints(cout, "bias", Init::Const(0.0))?;
+    Ok(ConvTranspose3d {
+        w,
+        b,
+        path: vb.prefix(),
+    })
+}
+
+impl Module for ConvTranspose3d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        ops::conv_transpose3d(x, &self.w, Some(&self.b), 2, 1, 1)
+    }
+}
+
+impl Emit for ConvTranspose3d {
+    fn emit(&self, g: &mut GraphBuilder, x: &str) -> EmitResult {
+        let w = g.weight_tensor(&format!("{}.weight", self.path), &self.w)?;
+        let b = g.weight_tensor(&format!("{}.bias", self.path), &self.b)?;
+        Ok(g.node(
+            "ConvTranspose",
+            &[x, &w, &b],
+            vec![
+                Attr::Ints("kernel_shape", vec![3, 3, 3]),
+                Attr::Ints("pads", vec![1, 1, 1, 1, 1, 1]),
+                Attr::Ints("strides", vec![2, 2, 2]),
+                Attr::Ints("output_padding", vec![1, 1, 1]),
+            ],
+        ))
     }
 }
 
@@ -94,13 +150,14 @@ impl Conv3d {
         let b = g.weight_tensor(&format!("{}.bias", self.path), &self.b)?;
         let k = self.w.dim(2)? as i64;
         let p = self.pad as i64;
+        let s = self.stride as i64;
         Ok(g.node(
             "Conv",
             &[x, &w, &b],
             vec![
                 Attr::Ints("kernel_shape", vec![k, k, k]),
                 Attr::Ints("pads", vec![p, p, p, p, p, p]),
-                Attr::Ints("strides", vec![1, 1, 1]),
+                Attr::Ints("strides", vec![s, s, s]),
             ],
         ))
     }

@@ -262,6 +262,267 @@ pub fn warp_x(img: &Tensor, disp: &Tensor) -> Result<(Tensor, Tensor)> {
     Ok((out, inside))
 }
 
+/// 3-D transposed convolution, NCDHW, weight [cin, cout, k, k, k], optional bias, through the
+/// project's kernels; used with `(stride 2, pad 1, output pad 1)` it doubles D, H and W exactly
+/// as ONNX ConvTranspose does with the same attributes.
+pub fn conv_transpose3d(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+    out_pad: usize,
+) -> Result<Tensor> {
+    cbem_kernels::conv_transpose3d(
+        x,
+        w,
+        b,
+        cbem_kernels::ConvTranspose3dParams::new(stride, pad, out_pad),
+    )
+}
+
+/// Mirrors [B, C, H, W] along x. Used to get the right view's disparity from the same network:
+/// run it on (flip(right), flip(left)) and flip the result back (the sign stays).
+pub fn flip_x(x: &Tensor) -> Result<Tensor> {
+    let w = x.dim(D::Minus1)?;
+    let idx: Vec<u32> = (0..w as u32).rev().collect();
+    x.index_select(&Tensor::from_vec(idx, w, x.device())?, 3)
+}
+
+/// Warps right features [B, C, H, W] by per-pixel float hypotheses `disp` [B, D, H, W] (pixels
+/// of this resolution): out[b, c, k, y, x] = f[b, c, y, x - disp[b, k, y, x]] with linear
+/// interpolation along x, taps outside the image counted as zero. Returns [B, C, D, H, W].
+/// Hypotheses stay float, so the gradient reaches `disp` through the interpolation weights (and
+/// from there the learnable range scalars, which CFNet's integer cast cut off).
+pub fn warp_features(f: &Tensor, disp: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = f.dims4()?;
+    let dn = disp.dim(1)?;
+    let dev = f.device();
+    let xs = Tensor::arange(0f32, w as f32, dev)?
+        .to_dtype(disp.dtype())?
+        .reshape((1, 1, 1, w))?;
+    let pos = xs.broadcast_sub(disp)?;
+    let x0 = pos.detach().floor()?;
+    let frac = (&pos - &x0)?;
+    let x1 = (&x0 + 1.0)?;
+    let hi = (w - 1) as f64;
+    let x0c = x0.clamp(0f64, hi)?;
+    let x1c = x1.clamp(0f64, hi)?;
+    // a tap is kept only where clamping left it alone: zero padding outside the image
+    let v0 = x0.eq(&x0c)?.to_dtype(f.dtype())?;
+    let v1 = x1.eq(&x1c)?.to_dtype(f.dtype())?;
+    let w0 = ((1.0 - &frac)? * v0)?.unsqueeze(1)?;
+    let w1 = (frac * v1)?.unsqueeze(1)?;
+    let shape = (b, c, dn, h, w);
+    let idx = |x: &Tensor| -> Result<Tensor> {
+        x.to_dtype(DType::U32)?
+            .unsqueeze(1)?
+            .broadcast_as(shape)?
+            .contiguous()
+    };
+    let src = f.unsqueeze(2)?.broadcast_as(shape)?.contiguous()?;
+    let g0 = src.gather(&idx(&x0c)?, 4)?;
+    let g1 = src.gather(&idx(&x1c)?, 4)?;
+    g0.broadcast_mul(&w0)? + g1.broadcast_mul(&w1)?
+}
+
+/// ONNX emission of [`warp_features`]: Floor, Min/Max clamping, GatherElements along x on the
+/// features expanded over the hypotheses, and the same weights (exact, runs on every backend).
+/// `channels` and `hyps` are the static C and D.
+pub fn emit_warp_features(
+    g: &mut GraphBuilder,
+    f: &str,
+    disp: &str,
+    channels: usize,
+    hyps: usize,
+) -> String {
+    let shape = g.node("Shape", &[f], vec![]);
+    let w_i = g.slice(&shape, &[3], &[4], &[0]);
+    let w_f = g.node("Cast", &[&w_i], vec![Attr::Int("to", 1)]);
+    let w_s = g.squeeze(&w_f, &[0]);
+    let zero = g.scalar_f32(0.0);
+    let one = g.scalar_f32(1.0);
+    let xs = g.node("Range", &[&zero, &w_s, &one], vec![]);
+    let pos = g.sub(&xs, disp);
+    let x0 = g.node("Floor", &[&pos], vec![]);
+    let frac = g.sub(&pos, &x0);
+    let x1 = g.add(&x0, &one);
+    let hi = g.sub(&w_f, &one);
+    let clamp = |g: &mut GraphBuilder, x: &str| {
+        let lo = g.node("Max", &[x, &zero], vec![]);
+        g.node("Min", &[&lo, &hi], vec![])
+    };
+    let x0c = clamp(g, &x0);
+    let x1c = clamp(g, &x1);
+    let valid = |g: &mut GraphBuilder, a: &str, b: &str| {
+        let e = g.node("Equal", &[a, b], vec![]);
+        g.node("Cast", &[&e], vec![Attr::Int("to", 1)])
+    };
+    let v0 = valid(g, &x0, &x0c);
+    let v1 = valid(g, &x1, &x1c);
+    let omf = g.sub(&one, &frac);
+    let w0 = g.mul(&omf, &v0);
+    let w1 = g.mul(&frac, &v1);
+    let w0 = g.unsqueeze(&w0, &[1]);
+    let w1 = g.unsqueeze(&w1, &[1]);
+    let over_c = g.const_i64(&[1, channels as i64, 1, 1, 1]);
+    let over_d = g.const_i64(&[1, 1, hyps as i64, 1, 1]);
+    let fu = g.unsqueeze(f, &[2]);
+    let src = g.node("Expand", &[&fu, &over_d], vec![]);
+    let gather = |g: &mut GraphBuilder, x: &str| {
+        let i = g.node("Cast", &[x], vec![Attr::Int("to", 7)]);
+        let i = g.unsqueeze(&i, &[1]);
+        let i = g.node("Expand", &[&i, &over_c], vec![]);
+        g.node("GatherElements", &[&src, &i], vec![Attr::Int("axis", 4)])
+    };
+    let g0 = gather(g, &x0c);
+    let g1 = gather(g, &x1c);
+    let a = g.mul(&g0, &w0);
+    let b = g.mul(&g1, &w1);
+    g.add(&a, &b)
+}
+
+/// Group-wise correlation of left features [B, C, 1, H, W] with warped right features
+/// [B, C, D, H, W]: [B, G, D, H, W].
+pub fn group_corr5(l: &Tensor, r: &Tensor, groups: usize) -> Result<Tensor> {
+    let (b, c, d, h, w) = r.dims5()?;
+    l.broadcast_mul(r)?
+        .reshape((b, groups, c / groups, d, h, w))?
+        .mean(2)
+}
+
+/// ONNX emission of [`group_corr5`]: Mul then a fixed grouped 1x1x1 Conv averaging each group.
+pub fn emit_group_corr5(
+    g: &mut GraphBuilder,
+    l: &str,
+    r: &str,
+    channels: usize,
+    groups: usize,
+) -> String {
+    let per = channels / groups;
+    let prod = g.mul(l, r);
+    let w = g.const_f32(
+        &[groups as i64, per as i64, 1, 1, 1],
+        &vec![1.0 / per as f32; channels],
+    );
+    g.node(
+        "Conv",
+        &[&prod, &w],
+        vec![
+            Attr::Int("group", groups as i64),
+            Attr::Ints("kernel_shape", vec![1, 1, 1]),
+        ],
+    )
+}
+
+/// Soft-argmin over per-pixel hypotheses `hyps` [B, D, H, W]: like [`soft_argmin`], returns
+/// (d_hat, sigma) [B, 1, H, W] in the hypotheses' units.
+pub fn soft_argmin_pixel(cost: &Tensor, hyps: &Tensor) -> Result<(Tensor, Tensor)> {
+    let p = candle_nn::ops::softmax(&cost.neg()?, 1)?;
+    let d = (&p * hyps)?.sum_keepdim(1)?;
+    let var = (&p * hyps.broadcast_sub(&d)?.sqr()?)?.sum_keepdim(1)?;
+    let sigma = (var + 1e-6)?.sqrt()?;
+    Ok((d, sigma))
+}
+
+/// ONNX emission of [`soft_argmin_pixel`].
+pub fn emit_soft_argmin_pixel(g: &mut GraphBuilder, cost: &str, hyps: &str) -> (String, String) {
+    let neg = g.node("Neg", &[cost], vec![]);
+    let p = g.node("Softmax", &[&neg], vec![Attr::Int("axis", 1)]);
+    let pd = g.mul(&p, hyps);
+    let d = g.reduce_sum(&pd, &[1], true);
+    let diff = g.sub(hyps, &d);
+    let sq = g.mul(&diff, &diff);
+    let psq = g.mul(&p, &sq);
+    let var = g.reduce_sum(&psq, &[1], true);
+    let var = g.add_scalar(&var, 1e-6);
+    let sigma = g.node("Sqrt", &[&var], vec![]);
+    (d, sigma)
+}
+
+/// Hypotheses of a refinement stage (SPEC §3). From the previous stage's estimate `d` and
+/// uncertainty `sigma` ([B, 1, h, w], previous-scale pixels) and the learnable scalars `s`,
+/// `eps` ([1]): the range d ± ((s + 1) sigma + eps) is upsampled x2 bilinearly (values x2), widened
+/// symmetrically to at least `n - 1` px (one pixel between hypotheses), shifted inside
+/// [-lim, lim] where it pokes out and then clamped there (shifting first keeps its width, unlike
+/// an independent clamp of both ends, CFNet issue 23). Returns `n` float hypotheses
+/// lo + k (hi - lo) / (n - 1), k = 0..n-1, [B, n, 2h, 2w].
+pub fn refine_hypotheses(
+    d: &Tensor,
+    sigma: &Tensor,
+    s: &Tensor,
+    eps: &Tensor,
+    n: usize,
+    lim: f32,
+) -> Result<Tensor> {
+    let half = sigma
+        .broadcast_mul(&(s + 1.0)?.reshape((1, 1, 1, 1))?)?
+        .broadcast_add(&eps.reshape((1, 1, 1, 1))?)?;
+    let lo = (upsample_bilinear(&(d - &half)?, 2)? * 2.0)?;
+    let hi = (upsample_bilinear(&(d + &half)?, 2)? * 2.0)?;
+    let c = ((&lo + &hi)? * 0.5)?;
+    let hw = ((hi - &lo)? * 0.5)?.maximum((n - 1) as f32 * 0.5)?;
+    let lo = (&c - &hw)?;
+    let hi = (&c + &hw)?;
+    let lim = lim as f64;
+    let shift = ((lo.affine(-1.0, -lim)?).relu()? - (hi.affine(1.0, -lim)?).relu()?)?;
+    let lo = (lo + &shift)?.clamp(-lim, lim)?;
+    let hi = (hi + &shift)?.clamp(-lim, lim)?;
+    let ks: Vec<f32> = (0..n).map(|k| k as f32 / (n - 1) as f32).collect();
+    let ks = Tensor::from_vec(ks, (1, n, 1, 1), d.device())?.to_dtype(d.dtype())?;
+    lo.broadcast_add(&(hi - &lo)?.broadcast_mul(&ks)?)
+}
+
+/// ONNX emission of [`refine_hypotheses`]; `s` and `eps` are the names of [1] initializers.
+pub fn emit_refine_hypotheses(
+    g: &mut GraphBuilder,
+    d: &str,
+    sigma: &str,
+    s: &str,
+    eps: &str,
+    n: usize,
+    lim: f32,
+) -> String {
+    let s1 = g.add_scalar(s, 1.0);
+    let half = g.mul(sigma, &s1);
+    let half = g.add(&half, eps);
+    let lo = g.sub(d, &half);
+    let hi = g.add(d, &half);
+    let lo = emit_upsample_bilinear(g, &lo, 2);
+    let lo = g.mul_scalar(&lo, 2.0);
+    let hi = emit_upsample_bilinear(g, &hi, 2);
+    let hi = g.mul_scalar(&hi, 2.0);
+    let sum = g.add(&lo, &hi);
+    let c = g.mul_scalar(&sum, 0.5);
+    let diff = g.sub(&hi, &lo);
+    let hw = g.mul_scalar(&diff, 0.5);
+    let minhw = g.scalar_f32((n - 1) as f32 * 0.5);
+    let hw = g.node("Max", &[&hw, &minhw], vec![]);
+    let lo = g.sub(&c, &hw);
+    let hi = g.add(&c, &hw);
+    let nlo = g.mul_scalar(&lo, -1.0);
+    let under = g.add_scalar(&nlo, -lim);
+    let under = g.node("Relu", &[&under], vec![]);
+    let over = g.add_scalar(&hi, -lim);
+    let over = g.node("Relu", &[&over], vec![]);
+    let shift = g.sub(&under, &over);
+    let lmin = g.scalar_f32(-lim);
+    let lmax = g.scalar_f32(lim);
+    let clamp = |g: &mut GraphBuilder, x: &str| {
+        let a = g.node("Max", &[x, &lmin], vec![]);
+        g.node("Min", &[&a, &lmax], vec![])
+    };
+    let lo = g.add(&lo, &shift);
+    let lo = clamp(g, &lo);
+    let hi = g.add(&hi, &shift);
+    let hi = clamp(g, &hi);
+    let ks: Vec<f32> = (0..n).map(|k| k as f32 / (n - 1) as f32).collect();
+    let ks = g.const_f32(&[1, n as i64, 1, 1], &ks);
+    let span = g.sub(&hi, &lo);
+    let steps = g.mul(&span, &ks);
+    g.add(&lo, &steps)
+}
+
 /// Pads the bottom and right of [B, C, H, W] by edge replication up to a multiple of `m`.
 pub fn pad_to_multiple(x: &Tensor, m: usize) -> Result<Tensor> {
     let (_, _, h, w) = x.dims4()?;

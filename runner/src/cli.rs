@@ -2,10 +2,11 @@
 
 use crate::error::{Error, Result};
 use crate::model::Engine;
-use crate::{model, ortlib, preview};
+use crate::scene::{InferReport, Job};
+use crate::{dev, model, ortlib, preview, scene};
 use cbem::data::dataset::{list_pairs, load_sample, Format};
-use cbem::data::raster::{read_raster, write_disparity_tiff, Plane};
-use cbem::metrics::{DispStats, EvalReport};
+use cbem::data::raster::{write_disparity_tiff, Plane};
+use cbem::metrics::{auroc, sparsification, DispStats, EvalReport};
 use clap::{Args, Parser, Subcommand};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -50,26 +51,61 @@ pub enum Command {
     Infer(InferArgs),
     /// Run every pair of a labelled dataset and report EPE, D1 and bad1.
     Eval(EvalArgs),
+    /// Developer tools (scene mosaics, map differences, receptive field).
+    #[command(subcommand, hide = true)]
+    Dev(dev::Dev),
 }
 
 /// Arguments of `cbem-run infer`.
+///
+/// Scenes of any size run tile by tile with memory bounded by the tile size and the scene width;
+/// TIFF inputs (striped or tiled, any compression the `tiff` crate reads) are streamed, PNG inputs
+/// are decoded whole, so large scenes belong in TIFF. NaN or infinite input pixels are an error
+/// (with their count and first location), never silently masked.
 #[derive(Debug, Args)]
 pub struct InferArgs {
     /// Model folder with model.json (default: models/default, else models/tiny).
     #[arg(long, value_name = "DIR")]
     pub model: Option<PathBuf>,
-    /// Left (reference) view: TIFF or PNG, 1 or 3 bands, 8/16-bit or float.
+    /// Left (reference) view: TIFF or PNG, 1/3/4 bands, 8/16-bit or single-band float.
     #[arg(long, value_name = "FILE")]
     pub left: PathBuf,
-    /// Right view, same size as the left.
+    /// Right view, same size as the left (its radiometry may differ: the graph standardises each
+    /// view separately).
     #[arg(long, value_name = "FILE")]
     pub right: PathBuf,
-    /// Output disparity: float32 TIFF, -999 where invalid, the left view's GeoTIFF tags.
+    /// Output disparity: float32 TIFF, -999 where invalid (GDAL_NODATA), the left view's GeoTIFF
+    /// tags.
     #[arg(long, value_name = "DISP.tif")]
     pub out: PathBuf,
-    /// Also write a colour preview PNG with a legend strip.
+    /// Error score: float32 TIFF of the model's sigma (predicted uncertainty in px; higher means
+    /// less trustworthy) until a CBEM graph is available.
+    #[arg(long, value_name = "SCORE.tif")]
+    pub score: Option<PathBuf>,
+    /// Right-view disparity, float32 TIFF in SPEC §2's convention for the right view (its pixel x
+    /// matches the left pixel x - d), so it has the opposite sign of the left disparity.
+    #[arg(long, value_name = "RDISP.tif")]
+    pub right_out: Option<PathBuf>,
+    /// Left-right consistency mask: u8 TIFF, 1 where |d_l(x) - d_r'(x - d_l(x))| <= 1 px (d_r' the
+    /// right disparity with the left's sign), 0 elsewhere. Costs a second pass of the model.
+    #[arg(long, value_name = "MASK.tif")]
+    pub lr_mask: Option<PathBuf>,
+    /// Colour preview PNG with a legend strip (subsampled to at most 2048 px on its long side).
     #[arg(long, value_name = "P.png")]
     pub preview: Option<PathBuf>,
+    /// Lowest disparity to search (default: the model's). The range may be moved anywhere but not
+    /// widened beyond the model's.
+    #[arg(long, allow_negative_numbers = true, value_name = "PX")]
+    pub min_disp: Option<f32>,
+    /// Upper end (exclusive) of the searched range (default: the model's).
+    #[arg(long, allow_negative_numbers = true, value_name = "PX")]
+    pub max_disp: Option<f32>,
+    /// Interior tile side in pixels; 0 runs the whole scene as one tile (memory grows with it).
+    #[arg(long, value_name = "PX", default_value_t = scene::DEFAULT_TILE)]
+    pub tile: usize,
+    /// Context margin around every tile in pixels (default: twice the measured receptive field).
+    #[arg(long, value_name = "PX", default_value_t = scene::DEFAULT_MARGIN)]
+    pub margin: usize,
 }
 
 /// Arguments of `cbem-run eval`.
@@ -93,6 +129,10 @@ pub struct EvalArgs {
     /// Upper end (exclusive) of the evaluated range (default: the model's range).
     #[arg(long, allow_negative_numbers = true)]
     pub dmax: Option<f32>,
+    /// Also write the per-image and pooled metrics, with the AUROC and sparsification curve of
+    /// the score (sigma) against |err| > 1 px, to this JSON file.
+    #[arg(long, value_name = "REPORT.json")]
+    pub report: Option<PathBuf>,
 }
 
 /// Runs a parsed command line, printing its report on stdout.
@@ -100,13 +140,14 @@ pub fn run(cli: Cli) -> Result<()> {
     let threads = resolve_threads(cli.threads)?;
     match cli.command {
         Command::Infer(a) => {
-            let report = infer(&a, cli.ort_lib.as_deref(), threads)?;
+            let report = infer(&a, cli.ort_lib.as_deref(), threads, !cli.json)?;
             print_report(&report, cli.json, InferReport::text)
         }
         Command::Eval(a) => {
             let report = eval(&a, cli.ort_lib.as_deref(), threads, cli.json)?;
             print_report(&report, cli.json, EvalSummary::text)
         }
+        Command::Dev(d) => dev::run(&d, cli.ort_lib.as_deref(), threads),
     }
 }
 
@@ -138,29 +179,6 @@ fn model_dir(arg: Option<&Path>) -> Result<PathBuf> {
     }
 }
 
-/// Fails before any expensive work when an output cannot possibly be written; the atomic writer
-/// would catch it too, but only after the whole inference.
-fn check_output_parent(path: &Path, what: &str) -> Result<()> {
-    let parent = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    if !parent.is_dir() {
-        return Err(Error::Usage(format!(
-            "{what} {}: output folder {} does not exist",
-            path.display(),
-            parent.display()
-        )));
-    }
-    if path.is_dir() {
-        return Err(Error::Usage(format!(
-            "{what} {} is a folder, not a file name",
-            path.display()
-        )));
-    }
-    Ok(())
-}
-
 /// Replaces non-finite model outputs with the invalid marker, so that downstream tools that only
 /// know -999 never see NaN. Returns how many values were replaced.
 pub fn sanitize(disp: &mut Plane) -> usize {
@@ -190,77 +208,28 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// Timings of one `infer` run, in milliseconds.
-#[derive(Debug, Serialize)]
-pub struct InferTimings {
-    /// Decoding both views.
-    pub read_ms: f64,
-    /// Loading onnxruntime and building the session.
-    pub load_ms: f64,
-    /// The graph run itself.
-    pub infer_ms: f64,
-    /// Writing the TIFF and the preview.
-    pub write_ms: f64,
-}
-
-/// What `infer` did, for the text or JSON report.
-#[derive(Debug, Serialize)]
-pub struct InferReport {
-    /// Model folder used.
-    pub model: PathBuf,
-    /// onnxruntime library used.
-    pub ort_lib: PathBuf,
-    /// Intra-op threads.
-    pub threads: usize,
-    /// Image width.
-    pub width: usize,
-    /// Image height.
-    pub height: usize,
-    /// Disparity TIFF written.
-    pub out: PathBuf,
-    /// Preview PNG written, if any.
-    pub preview: Option<PathBuf>,
-    /// Pixels written as -999 because the model gave a non-finite value.
-    pub invalid_pixels: usize,
-    /// Smallest and largest valid disparity.
-    pub disparity_min_max: Option<(f32, f32)>,
-    /// Timings.
-    pub timings: InferTimings,
-    /// Inference throughput in megapixels per second.
-    pub mpx_per_s: f64,
-}
-
-impl InferReport {
-    fn text(&self) -> String {
-        let t = &self.timings;
-        let mut s = format!(
-            "disparity {}x{} -> {}\n",
-            self.width,
-            self.height,
-            self.out.display()
-        );
-        if let Some(p) = &self.preview {
-            s += &format!("preview -> {}\n", p.display());
-        }
-        if let Some((lo, hi)) = self.disparity_min_max {
-            s += &format!("disparity range {lo:.2} .. {hi:.2} px");
-        }
-        if self.invalid_pixels > 0 {
-            s += &format!(", {} invalid pixel(s) written as -999", self.invalid_pixels);
-        }
-        s += "\n";
-        s += &format!(
-            "time: read {:.1} ms, load {:.1} ms, infer {:.1} ms ({:.2} Mpx/s, {} thread(s)), write {:.1} ms\n",
-            t.read_ms, t.load_ms, t.infer_ms, self.mpx_per_s, self.threads, t.write_ms
-        );
-        s
-    }
-}
-
-fn read_view(path: &Path) -> Result<(cbem::data::raster::Raster, Plane)> {
-    let raster = read_raster(path)?;
-    let plane = raster.intensity(path)?;
-    Ok((raster, plane))
+/// `cbem-run infer`: resolves the arguments and runs [`scene::infer`].
+pub fn infer(
+    a: &InferArgs,
+    ort_lib: Option<&Path>,
+    threads: usize,
+    progress: bool,
+) -> Result<InferReport> {
+    let job = Job {
+        model: model_dir(a.model.as_deref())?,
+        left: a.left.clone(),
+        right: a.right.clone(),
+        out: a.out.clone(),
+        score: a.score.clone(),
+        right_out: a.right_out.clone(),
+        lr_mask: a.lr_mask.clone(),
+        preview: a.preview.clone(),
+        range: (a.min_disp, a.max_disp),
+        tile: a.tile,
+        margin: a.margin,
+        progress,
+    };
+    scene::infer(&job, ort_lib, threads)
 }
 
 fn mpx_per_s(pixels: usize, ms: f64) -> f64 {
@@ -269,81 +238,6 @@ fn mpx_per_s(pixels: usize, ms: f64) -> f64 {
     } else {
         0.0
     }
-}
-
-/// `cbem-run infer`.
-pub fn infer(a: &InferArgs, ort_lib: Option<&Path>, threads: usize) -> Result<InferReport> {
-    let dir = model_dir(a.model.as_deref())?;
-    check_output_parent(&a.out, "--out")?;
-    if let Some(p) = &a.preview {
-        check_output_parent(p, "--preview")?;
-        if p == &a.out {
-            return Err(Error::Usage(
-                "--preview and --out name the same file".into(),
-            ));
-        }
-    }
-
-    let t = Instant::now();
-    let (left_raster, left) = read_view(&a.left)?;
-    let (_, right) = read_view(&a.right)?;
-    if (left.width, left.height) != (right.width, right.height) {
-        return Err(cbem::Error::SizeMismatch {
-            what: format!("left {} and right {}", a.left.display(), a.right.display()),
-            a_w: left.width,
-            a_h: left.height,
-            b_w: right.width,
-            b_h: right.height,
-        }
-        .into());
-    }
-    let read_ms = ms(t);
-
-    let t = Instant::now();
-    let lib = ortlib::locate(ort_lib)?;
-    let env = ortlib::init(&lib)?;
-    let mut engine = Engine::load(&env, &dir, threads)?;
-    let load_ms = ms(t);
-
-    let t = Instant::now();
-    let (mut disp, _sigma) = engine.run(&left, &right)?;
-    let infer_ms = ms(t);
-    let invalid_pixels = sanitize(&mut disp);
-
-    let t = Instant::now();
-    write_disparity_tiff(&a.out, &disp, left_raster.geo.as_ref())?;
-    let range = engine.manifest().disparity_range;
-    if let Some(p) = &a.preview {
-        preview::write(p, &disp, range.min, range.max)?;
-    }
-    let write_ms = ms(t);
-
-    let disparity_min_max =
-        disp.data
-            .iter()
-            .filter(|v| **v != INVALID)
-            .fold(None, |acc: Option<(f32, f32)>, &v| match acc {
-                None => Some((v, v)),
-                Some((lo, hi)) => Some((lo.min(v), hi.max(v))),
-            });
-    Ok(InferReport {
-        model: dir,
-        ort_lib: lib.path,
-        threads,
-        width: left.width,
-        height: left.height,
-        out: a.out.clone(),
-        preview: a.preview.clone(),
-        invalid_pixels,
-        disparity_min_max,
-        mpx_per_s: mpx_per_s(left.width * left.height, infer_ms),
-        timings: InferTimings {
-            read_ms,
-            load_ms,
-            infer_ms,
-            write_ms,
-        },
-    })
 }
 
 /// What `eval` measured, for the text or JSON report.
@@ -393,6 +287,20 @@ impl EvalSummary {
     }
 }
 
+/// How well the score ranks the errors of one image (or of all pixels pooled).
+///
+/// Pooling needs every valid pixel's (score, prediction, truth) at once, 12 bytes a pixel; eval
+/// sets are tiles of a few megapixels, so that is accepted here (`infer` never does it).
+#[derive(Debug, Serialize)]
+pub struct ScoreQuality {
+    /// Image name, or "pooled".
+    pub name: String,
+    /// AUROC of the score for |d - gt| > 1 px; None when one class is empty.
+    pub auroc: Option<f64>,
+    /// (k %, EPE of the k % lowest-score pixels), k = 10..100.
+    pub sparsification: Vec<(u32, f64)>,
+}
+
 /// `cbem-run eval`.
 pub fn eval(
     a: &EvalArgs,
@@ -407,6 +315,9 @@ pub fn eval(
     let dir = model_dir(a.model.as_deref())?;
     // list_pairs reports a missing folder and an empty listing itself.
     let pairs = list_pairs(&a.data, format)?;
+    if let Some(r) = &a.report {
+        scene::check_output_parent(r, "--report")?;
+    }
     if let Some(out) = &a.out_dir {
         std::fs::create_dir_all(out).map_err(|source| Error::Io {
             path: out.clone(),
@@ -433,6 +344,8 @@ pub fn eval(
         indicatif::ProgressBar::new(pairs.len() as u64)
     };
     let mut metrics = EvalReport::default();
+    let mut per_image_score = Vec::new();
+    let (mut all_score, mut all_pred, mut all_gt) = (Vec::new(), Vec::new(), Vec::new());
     let (mut infer_ms, mut pixels) = (0.0, 0usize);
     for pair in &pairs {
         bar.set_message(pair.name.clone());
@@ -454,7 +367,7 @@ pub fn eval(
             .into());
         }
         let t = Instant::now();
-        let (mut disp, _sigma) = engine.run(&sample.left, &sample.right)?;
+        let (mut disp, sigma) = engine.run(&sample.left, &sample.right)?;
         infer_ms += ms(t);
         pixels += disp.width * disp.height;
         // Metrics see the raw output: they count a non-finite prediction as an error, whereas
@@ -462,6 +375,16 @@ pub fn eval(
         let mut stats = DispStats::default();
         stats.accumulate(&disp.data, &gt.data, dmin, dmax);
         metrics.push(sample.name.clone(), stats);
+        if a.report.is_some() {
+            per_image_score.push(ScoreQuality {
+                name: sample.name.clone(),
+                auroc: auroc(&sigma.data, &disp.data, &gt.data, dmin, dmax),
+                sparsification: sparsification(&sigma.data, &disp.data, &gt.data, dmin, dmax),
+            });
+            all_score.extend_from_slice(&sigma.data);
+            all_pred.extend_from_slice(&disp.data);
+            all_gt.extend_from_slice(&gt.data);
+        }
         if let Some(out) = &a.out_dir {
             sanitize(&mut disp);
             write_disparity_tiff(
@@ -479,6 +402,28 @@ pub fn eval(
         bar.inc(1);
     }
     bar.finish_and_clear();
+    let pooled_score = ScoreQuality {
+        name: "pooled".into(),
+        auroc: auroc(&all_score, &all_pred, &all_gt, dmin, dmax),
+        sparsification: sparsification(&all_score, &all_pred, &all_gt, dmin, dmax),
+    };
+    if let Some(path) = &a.report {
+        let doc = serde_json::json!({
+            "model": dir,
+            "data": a.data,
+            "format": a.format,
+            "range": [dmin, dmax],
+            "metrics": &metrics,
+            "score": {
+                "what": "model sigma (predicted uncertainty); AUROC against |d - gt| > 1 px",
+                "pooled": pooled_score,
+                "per_image": per_image_score,
+            },
+        });
+        let text = serde_json::to_string_pretty(&doc)
+            .map_err(|e| Error::Usage(format!("cannot render the JSON report: {e}")))?;
+        cbem::fsutil::write_atomic(path, text.as_bytes())?;
+    }
     Ok(EvalSummary {
         model: dir,
         data: a.data.clone(),

@@ -7,9 +7,13 @@
 #![warn(missing_docs)]
 
 pub mod cli;
+pub mod dev;
 pub mod error;
 pub mod model;
 pub mod ortlib;
 pub mod preview;
+pub mod scene;
+pub mod stream;
+pub mod tiling;
 
 pub use error::{Error, Result};

@@ -1,0 +1,529 @@
+//! `cbem-run infer`: tiled, streaming inference over a scene of any size.
+//!
+//! Memory is bounded by the tile size and the scene width: both views are read one band of tile
+//! rows at a time (plus the context margin), each tile of the band goes through the graph, and the
+//! outputs are written strip by strip while the next band is read. Nothing scene-sized is held
+//! except the preview, which is subsampled to at most [`PREVIEW_MAX`] pixels on its long side.
+
+use crate::error::{Error, Result};
+use crate::model::Engine;
+use crate::stream::{SampleType, Source, StripWriter};
+use crate::tiling::{run_band, Plan};
+use crate::{ortlib, preview};
+use cbem::data::raster::Plane;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Disparity written where there is no usable value (SPEC §2).
+pub const INVALID: f32 = cbem::data::raster::INVALID_DISP;
+
+/// The GDAL_NODATA value of every float output, as GDAL writes it.
+pub const NODATA: &str = "-999";
+
+/// Default interior tile side. 512 keeps a tile's graph run within a few hundred MB for the tiny
+/// and default models while the margin overhead stays moderate.
+pub const DEFAULT_TILE: usize = 512;
+
+/// Default context margin. Measured on the tiny model (`cbem-run dev receptive`): a one-pixel
+/// perturbation changes the output by more than 1e-3 px up to about 60 px away; the default is
+/// twice that rounded up to a multiple of 32, because the graph pads to multiples of 32 and
+/// stage 1 works at 1/8 resolution.
+pub const DEFAULT_MARGIN: usize = 128;
+
+/// Longest side of the preview PNG; larger scenes are subsampled by an integer factor so the
+/// preview costs the same memory for every scene.
+pub const PREVIEW_MAX: usize = 2048;
+
+/// What `infer` is asked to do (the CLI's arguments, resolved).
+#[derive(Debug, Clone)]
+pub struct Job {
+    /// Model folder.
+    pub model: PathBuf,
+    /// Left view.
+    pub left: PathBuf,
+    /// Right view.
+    pub right: PathBuf,
+    /// Disparity output.
+    pub out: PathBuf,
+    /// Error-score output (the model's sigma until a CBEM graph exists).
+    pub score: Option<PathBuf>,
+    /// Right-view disparity output.
+    pub right_out: Option<PathBuf>,
+    /// Left-right consistency mask output.
+    pub lr_mask: Option<PathBuf>,
+    /// Colour preview output.
+    pub preview: Option<PathBuf>,
+    /// Requested search range; `None` takes the model's.
+    pub range: (Option<f32>, Option<f32>),
+    /// Interior tile side; 0 for one tile over the whole scene.
+    pub tile: usize,
+    /// Context margin.
+    pub margin: usize,
+    /// Show a progress bar on stderr (only drawn when stderr is a terminal).
+    pub progress: bool,
+}
+
+/// Timings of one `infer` run, in milliseconds.
+#[derive(Debug, Serialize)]
+pub struct InferTimings {
+    /// Opening and validating both views (a full streaming pass over each).
+    pub read_ms: f64,
+    /// Loading onnxruntime and building the session.
+    pub load_ms: f64,
+    /// Tiled inference including band reads and output writes.
+    pub infer_ms: f64,
+    /// Finishing the outputs and writing the preview.
+    pub write_ms: f64,
+}
+
+/// What `infer` did, for the text or JSON report.
+#[derive(Debug, Serialize)]
+pub struct InferReport {
+    /// Model folder used.
+    pub model: PathBuf,
+    /// onnxruntime library used.
+    pub ort_lib: PathBuf,
+    /// Intra-op threads.
+    pub threads: usize,
+    /// Image width.
+    pub width: usize,
+    /// Image height.
+    pub height: usize,
+    /// Disparity TIFF written.
+    pub out: PathBuf,
+    /// Score TIFF written, if any.
+    pub score: Option<PathBuf>,
+    /// Right disparity TIFF written, if any.
+    pub right_out: Option<PathBuf>,
+    /// LR mask written, if any.
+    pub lr_mask: Option<PathBuf>,
+    /// Preview PNG written, if any.
+    pub preview: Option<PathBuf>,
+    /// Searched range [min, max).
+    pub range: (f32, f32),
+    /// The model's native range.
+    pub model_range: (f32, f32),
+    /// Pixels the right view was shifted by to search `range` with the model's range.
+    pub shift: i64,
+    /// Interior tile side.
+    pub tile: usize,
+    /// Context margin.
+    pub margin: usize,
+    /// Graph runs (twice the tile count with a right disparity or LR mask).
+    pub tiles: usize,
+    /// Pixels written as -999 because the model gave a non-finite value.
+    pub invalid_pixels: usize,
+    /// Fraction of LR-consistent pixels, with `--lr-mask`.
+    pub lr_consistent: Option<f64>,
+    /// Smallest and largest valid disparity.
+    pub disparity_min_max: Option<(f32, f32)>,
+    /// Timings.
+    pub timings: InferTimings,
+    /// Inference throughput in megapixels per second.
+    pub mpx_per_s: f64,
+    /// Inference time per megapixel in seconds.
+    pub s_per_mpx: f64,
+    /// Peak resident memory of the process (VmHWM) in MiB; None where /proc is unavailable.
+    pub peak_rss_mib: Option<f64>,
+}
+
+impl InferReport {
+    /// The human-readable report.
+    pub fn text(&self) -> String {
+        let t = &self.timings;
+        let mut s = format!(
+            "disparity {}x{} -> {}\n",
+            self.width,
+            self.height,
+            self.out.display()
+        );
+        for (what, p) in [
+            ("score", &self.score),
+            ("right disparity", &self.right_out),
+            ("lr mask", &self.lr_mask),
+            ("preview", &self.preview),
+        ] {
+            if let Some(p) = p {
+                s += &format!("{what} -> {}\n", p.display());
+            }
+        }
+        s += &format!(
+            "searched [{}, {}) (model [{}, {}), shift {}), {} tile run(s) of {} px + {} px margin\n",
+            self.range.0,
+            self.range.1,
+            self.model_range.0,
+            self.model_range.1,
+            self.shift,
+            self.tiles,
+            self.tile,
+            self.margin
+        );
+        if let Some((lo, hi)) = self.disparity_min_max {
+            s += &format!("disparity range {lo:.2} .. {hi:.2} px");
+        }
+        if self.invalid_pixels > 0 {
+            s += &format!(", {} invalid pixel(s) written as -999", self.invalid_pixels);
+        }
+        if let Some(f) = self.lr_consistent {
+            s += &format!(", {:.1} % LR-consistent", 100.0 * f);
+        }
+        s += "\n";
+        s += &format!(
+            "time: read {:.1} ms, load {:.1} ms, infer {:.1} ms ({:.2} Mpx/s, {} thread(s)), write {:.1} ms\n",
+            t.read_ms, t.load_ms, t.infer_ms, self.mpx_per_s, self.threads, t.write_ms
+        );
+        if let Some(m) = self.peak_rss_mib {
+            s += &format!("peak memory {m:.0} MiB\n");
+        }
+        s
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Peak resident set size of this process in MiB (Linux `VmHWM`).
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// Fails before any expensive work when an output cannot possibly be written.
+pub fn check_output_parent(path: &Path, what: &str) -> Result<()> {
+    let parent = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    if !parent.is_dir() {
+        return Err(Error::Usage(format!(
+            "{what} {}: output folder {} does not exist",
+            path.display(),
+            parent.display()
+        )));
+    }
+    if path.is_dir() {
+        return Err(Error::Usage(format!(
+            "{what} {} is a folder, not a file name",
+            path.display()
+        )));
+    }
+    Ok(())
+}
+
+/// Resolves a requested range against the model's and returns (range, shift).
+///
+/// The model searches [mmin, mmax). A range [a, b) no wider than that is searched by shifting the
+/// right view by c = round(centre(a, b) - centre(mmin, mmax)) pixels (the model then sees
+/// x_r' = x_r + c, so it finds d - c) and adding c to the output; no retraining and no graph change.
+/// Because c is rounded to whole pixels, the model actually covers [mmin + c, mmax + c), which
+/// contains [a, b) whenever b - a <= mmax - mmin - 1; an exactly model-wide range needs an integral
+/// centre offset. Values outside [a, b) are kept (not clipped): they are the model's answer.
+pub fn resolve_range(
+    model: (f32, f32),
+    want: (Option<f32>, Option<f32>),
+) -> Result<((f32, f32), i64)> {
+    let (mmin, mmax) = model;
+    let (a, b) = match want {
+        (None, None) => return Ok(((mmin, mmax), 0)),
+        (Some(a), Some(b)) => (a, b),
+        (Some(a), None) => (a, a + (mmax - mmin)),
+        (None, Some(b)) => (b - (mmax - mmin), b),
+    };
+    if !(a.is_finite() && b.is_finite()) || a >= b {
+        return Err(Error::Usage(format!(
+            "disparity range [{a}, {b}) is empty; --min-disp must be below --max-disp"
+        )));
+    }
+    if b - a > mmax - mmin {
+        return Err(Error::Usage(format!(
+            "disparity range [{a}, {b}) is {} px wide but the model searches at most {} px ([{mmin}, {mmax})); narrow --min-disp/--max-disp",
+            b - a,
+            mmax - mmin
+        )));
+    }
+    let c = ((a + b) / 2.0 - (mmin + mmax) / 2.0).round() as i64;
+    if a < mmin + c as f32 || b > mmax + c as f32 {
+        return Err(Error::Usage(format!(
+            "disparity range [{a}, {b}) does not fit the model's [{mmin}, {mmax}) after a whole-pixel shift of {c}; make it at least 1 px narrower"
+        )));
+    }
+    Ok(((a, b), c))
+}
+
+/// Replaces non-finite values with the invalid marker; returns how many.
+pub fn sanitize(values: &mut [f32]) -> usize {
+    let mut n = 0;
+    for v in values {
+        if !v.is_finite() {
+            *v = INVALID;
+            n += 1;
+        }
+    }
+    n
+}
+
+/// Left-right consistency: 1 where the right view's disparity at the matched pixel agrees within
+/// 1 px. `right_same_sign` is the right-view disparity in the left view's sign (x_l = x_r + d).
+pub fn lr_check(left: &[f32], right_same_sign: &[f32], width: usize) -> Vec<u8> {
+    let mut mask = vec![0u8; left.len()];
+    for (i, &d) in left.iter().enumerate() {
+        if d == INVALID || !d.is_finite() {
+            continue;
+        }
+        let (x, row) = (i % width, i - i % width);
+        let xr = (x as f32 - d).round();
+        if xr < 0.0 || xr >= width as f32 {
+            continue;
+        }
+        let dr = right_same_sign[row + xr as usize];
+        if dr != INVALID && (d - dr).abs() <= 1.0 {
+            mask[i] = 1;
+        }
+    }
+    mask
+}
+
+/// Every output of one run; dropped before `finish`, all temporary files are removed.
+struct Outputs {
+    disp: StripWriter,
+    score: Option<StripWriter>,
+    right: Option<StripWriter>,
+    mask: Option<StripWriter>,
+}
+
+/// `cbem-run infer`.
+pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferReport> {
+    let mut names: Vec<(&Path, &str)> = vec![(&job.out, "--out")];
+    for (p, what) in [
+        (&job.score, "--score"),
+        (&job.right_out, "--right-out"),
+        (&job.lr_mask, "--lr-mask"),
+        (&job.preview, "--preview"),
+    ] {
+        if let Some(p) = p {
+            names.push((p, what));
+        }
+    }
+    for (i, (p, what)) in names.iter().enumerate() {
+        check_output_parent(p, what)?;
+        if let Some((_, other)) = names[..i].iter().find(|(q, _)| q == p) {
+            return Err(Error::Usage(format!("{what} and {other} name the same file")));
+        }
+        if *p == job.left.as_path() || *p == job.right.as_path() {
+            return Err(Error::Usage(format!("{what} would overwrite an input")));
+        }
+    }
+
+    let t = Instant::now();
+    let mut left = Source::open(&job.left)?;
+    let mut right = Source::open(&job.right)?;
+    if (left.width, left.height) != (right.width, right.height) {
+        return Err(cbem::Error::SizeMismatch {
+            what: format!("left {} and right {}", job.left.display(), job.right.display()),
+            a_w: left.width,
+            a_h: left.height,
+            b_w: right.width,
+            b_h: right.height,
+        }
+        .into());
+    }
+    let (w, h) = (left.width, left.height);
+    let scan_rows = if job.tile == 0 { 256 } else { job.tile };
+    left.scan(scan_rows)?;
+    right.scan(scan_rows)?;
+    let read_ms = ms(t);
+
+    let t = Instant::now();
+    let lib = ortlib::locate(ort_lib)?;
+    let env = ortlib::init(&lib)?;
+    let mut engine = Engine::load(&env, &job.model, threads)?;
+    let load_ms = ms(t);
+    let mr = engine.manifest().disparity_range;
+    let model_range = (mr.min, mr.max);
+    let (range, shift) = resolve_range(model_range, job.range)?;
+    let min = engine.manifest().min_size;
+    if w < min || h < min {
+        return Err(Error::Usage(format!(
+            "input is {w}x{h} but model {} needs at least {min}x{min}",
+            job.model.display()
+        )));
+    }
+    if job.tile != 0 && job.tile < min {
+        return Err(Error::Usage(format!(
+            "--tile {} is below the model's minimum size {min}",
+            job.tile
+        )));
+    }
+    // Widen by the model's full native range: the graph builds its cost volume over all of it,
+    // whatever part of it the user asked for.
+    let plan = Plan::new(w, h, job.tile, job.margin, model_range.0, model_range.1);
+    let two_way = job.right_out.is_some() || job.lr_mask.is_some();
+    let runs = plan.tiles() * if two_way { 2 } else { 1 };
+
+    let geo = left.geo.clone();
+    let f32_out = |p: &Path| StripWriter::create(p, w, h, SampleType::F32, Some(NODATA), geo.as_ref());
+    let mut outs = Outputs {
+        disp: f32_out(&job.out)?,
+        score: job.score.as_deref().map(f32_out).transpose()?,
+        right: job.right_out.as_deref().map(f32_out).transpose()?,
+        mask: job
+            .lr_mask
+            .as_deref()
+            .map(|p| StripWriter::create(p, w, h, SampleType::U8, None, geo.as_ref()))
+            .transpose()?,
+    };
+
+    let bar = if job.progress {
+        indicatif::ProgressBar::new(runs as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} tiles, {eta} left")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_message(
+        job.left
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+    );
+
+    let factor = w.max(h).div_ceil(PREVIEW_MAX).max(1);
+    let mut thumb: Vec<f32> = Vec::new();
+    let thumb_w = w.div_ceil(factor);
+    let (mut invalid, mut consistent) = (0usize, 0usize);
+    let mut minmax: Option<(f32, f32)> = None;
+    let t = Instant::now();
+    let dir = job.model.clone();
+    let mut model = |l: &Plane, r: &Plane| engine.run(l, r);
+    for (y0, y1) in plan.rows() {
+        let (ya, yb) = plan.context_rows(y0, y1);
+        let lb = left.rows(ya, yb)?;
+        let rb = right.rows(ya, yb)?;
+        let (mut disp, sigma) = run_band(&plan, &lb, &rb, ya, (y0, y1), shift, &mut model, || bar.inc(1))?;
+        invalid += sanitize(&mut disp.data);
+        for &v in &disp.data {
+            if v != INVALID {
+                minmax = Some(minmax.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))));
+            }
+        }
+        if two_way {
+            // The right view as reference is the mirrored problem: flip both views, swap them,
+            // and the model's answer, flipped back, is the right view's disparity with the left
+            // view's sign (x_l = x_r + d); the same shift applies because matched pixels have the
+            // same disparity from either side.
+            let (mut dr, _) = run_band(&plan, &rb.flip_x(), &lb.flip_x(), ya, (y0, y1), shift, &mut model, || bar.inc(1))?;
+            sanitize(&mut dr.data);
+            let dr = dr.flip_x();
+            if let Some(m) = outs.mask.as_mut() {
+                let mask = lr_check(&disp.data, &dr.data, w);
+                consistent += mask.iter().filter(|&&v| v == 1).count();
+                m.push_u8(&mask)?;
+            }
+            if let Some(o) = outs.right.as_mut() {
+                // Written in SPEC §2's convention for the right view (its pixel x matches the
+                // left pixel x - d), hence the opposite sign of the left disparity.
+                let neg: Vec<f32> = dr.data.iter().map(|&v| if v == INVALID { v } else { -v }).collect();
+                o.push_f32(&neg)?;
+            }
+        }
+        outs.disp.push_f32(&disp.data)?;
+        if let Some(o) = outs.score.as_mut() {
+            o.push_f32(&sigma.data)?;
+        }
+        for y in (y0..y1).filter(|y| y % factor == 0) {
+            let row = &disp.data[(y - y0) * w..(y - y0 + 1) * w];
+            thumb.extend(row.iter().step_by(factor));
+        }
+    }
+    drop(model);
+    let infer_ms = ms(t);
+    bar.finish_and_clear();
+
+    let t = Instant::now();
+    let Outputs {
+        disp,
+        score,
+        right: right_w,
+        mask,
+    } = outs;
+    for wr in [Some(disp), score, right_w, mask].into_iter().flatten() {
+        wr.finish()?;
+    }
+    if let Some(p) = &job.preview {
+        let plane = Plane {
+            width: thumb_w,
+            height: thumb.len() / thumb_w,
+            data: thumb,
+        };
+        preview::write(p, &plane, range.0, range.1)?;
+    }
+    let write_ms = ms(t);
+    let mpx = (w * h) as f64 / 1e6;
+    Ok(InferReport {
+        model: dir,
+        ort_lib: lib.path,
+        threads,
+        width: w,
+        height: h,
+        out: job.out.clone(),
+        score: job.score.clone(),
+        right_out: job.right_out.clone(),
+        lr_mask: job.lr_mask.clone(),
+        preview: job.preview.clone(),
+        range,
+        model_range,
+        shift,
+        tile: plan.tile,
+        margin: plan.margin,
+        tiles: runs,
+        invalid_pixels: invalid,
+        lr_consistent: job.lr_mask.as_ref().map(|_| consistent as f64 / (w * h) as f64),
+        disparity_min_max: minmax,
+        timings: InferTimings {
+            read_ms,
+            load_ms,
+            infer_ms,
+            write_ms,
+        },
+        mpx_per_s: if infer_ms > 0.0 { mpx / (infer_ms / 1e3) } else { 0.0 },
+        s_per_mpx: infer_ms / 1e3 / mpx,
+        peak_rss_mib: peak_rss_mib(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn range_resolution_shifts_by_the_centre_difference() {
+        let m = (-32.0, 32.0);
+        assert_eq!(resolve_range(m, (None, None)).unwrap(), ((-32.0, 32.0), 0));
+        assert_eq!(resolve_range(m, (Some(0.0), Some(48.0))).unwrap(), ((0.0, 48.0), 24));
+        assert_eq!(resolve_range(m, (Some(-80.0), Some(-20.0))).unwrap().1, -50);
+        assert_eq!(resolve_range(m, (Some(10.0), None)).unwrap(), ((10.0, 74.0), 42));
+        let e = resolve_range(m, (Some(-40.0), Some(40.0))).unwrap_err().to_string();
+        assert!(e.contains("at most 64 px"), "{e}");
+        let e = resolve_range(m, (Some(5.0), Some(5.0))).unwrap_err().to_string();
+        assert!(e.contains("empty"), "{e}");
+        // 64 px wide with a half-pixel centre cannot be covered after rounding.
+        assert!(resolve_range(m, (Some(0.5), Some(64.5))).is_err());
+    }
+
+    #[test]
+    fn lr_check_accepts_agreement_and_rejects_the_rest() {
+        let w = 6;
+        let left = vec![2.0, 2.0, 2.0, 2.0, INVALID, 2.0];
+        let mut right = vec![2.0; w];
+        right[3] = 5.0; // left x = 5 maps to right x = 3, which disagrees
+        let m = lr_check(&left, &right, w);
+        // x = 0, 1 map outside the image; x = 4 is invalid.
+        assert_eq!(m, vec![0, 0, 1, 1, 0, 0]);
+    }
+}
