@@ -41,6 +41,7 @@ bin="$target/release/cbem-run"
 # Build into a sibling and rename, so an interrupted run never leaves a half bundle under OUT_DIR.
 mkdir -p "$(dirname "$out")"
 tmp="$(mktemp -d "$(dirname "$out")/.bundle.XXXXXX")"
+chmod 755 "$tmp"
 trap 'rm -rf "$tmp"' EXIT
 cp "$bin" "$tmp/cbem-run"
 cp "$lib" "$tmp/"

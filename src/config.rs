@@ -148,8 +148,8 @@ impl ModelConfig {
             },
             other => {
                 return Err(Error::Invalid(format!(
-                    "unknown preset {other:?} (expected tiny, small, paper, tiny3, small3 or paper3)"
-                )))
+                "unknown preset {other:?} (expected tiny, small, paper, tiny3, small3 or paper3)"
+            )))
             }
         };
         Ok(c)
@@ -266,9 +266,10 @@ impl Default for LossConfig {
     }
 }
 
-/// Census weight of the cascade presets: the per-pixel census penalty (a Charbonnier of a soft
-/// Hamming sum over 49 taps) is roughly 20x the appearance term, so this puts the two on a par.
-pub const CASCADE_CENSUS_WEIGHT: f32 = 0.05;
+/// Census weight of the cascade presets: on untrained tiny3 the per-pixel census penalty (a
+/// Charbonnier of a soft Hamming sum over 49 taps) measured ~18 against ~0.2 for the appearance
+/// term, so 0.01 puts the two on a par (not tuned further).
+pub const CASCADE_CENSUS_WEIGHT: f32 = 0.01;
 
 /// How training runs.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -369,7 +370,10 @@ mod tests {
     fn old_configs_load_as_one_stage_and_serialise_unchanged() {
         let c = ModelConfig::preset("tiny").unwrap();
         let json = serde_json::to_string(&c).unwrap();
-        assert!(!json.contains("stages") && !json.contains("refine"), "{json}");
+        assert!(
+            !json.contains("stages") && !json.contains("refine"),
+            "{json}"
+        );
         let back: ModelConfig = serde_json::from_str(&json).unwrap();
         assert_eq!(back.stages, 1);
         assert_eq!(back, c);

@@ -1,9 +1,92 @@
-//! Unsupervised losses (SPEC §4): appearance (SSIM + L1), census and edge-aware smoothness.
+//! Unsupervised losses (SPEC §4): appearance (SSIM + L1), census and edge-aware smoothness,
+//! the forward-backward occlusion mask and the sum over the cascade's stages.
 //! Images are [B, 1, H, W] intensities in [0, 1]; disparities [B, 1, H, W] in pixels.
 
 use crate::config::LossConfig;
+use crate::model::StageOutput;
 use crate::ops;
-use candle_core::{Result, Tensor};
+use candle_core::{DType, Result, Tensor};
+
+/// Half side of the census window (7x7).
+pub const CENSUS_RADIUS: usize = 3;
+
+/// UnFlow's soft ternary census transform of a grey image [B, 1, H, W] in [0, 255]:
+/// t = (p - c) / sqrt(0.81 + (p - c)^2) for the 49 pixels p of the 7x7 window around c (zero
+/// padding outside the image), [B, 49, H, W].
+pub fn census_transform(grey: &Tensor) -> Result<Tensor> {
+    let r = CENSUS_RADIUS;
+    let k = 2 * r + 1;
+    // all 49 differences p - c as one fixed convolution (+1 at the tap, -1 at the centre), which
+    // runs on the fast conv kernels forward and backward instead of 49 shifted copies
+    let mut w = vec![0f32; k * k * k * k];
+    for t in 0..k * k {
+        w[t * k * k + t] += 1.0;
+        w[t * k * k + r * k + r] -= 1.0;
+    }
+    let w = Tensor::from_vec(w, (k * k, 1, k, k), grey.device())?.to_dtype(grey.dtype())?;
+    let diff = ops::conv2d(grey, &w, None, 1, r)?;
+    // conv zero padding gives p = 0 outside the image, as the shifted-copy definition
+    diff.broadcast_div(&(diff.sqr()? + 0.81)?.sqrt()?)
+}
+
+/// Per-pixel census penalty between two grey images [B, 1, H, W] in [0, 255]: the soft Hamming
+/// distance sum dt^2 / (0.1 + dt^2) over the window, through the Charbonnier
+/// (x^2 + 0.001^2)^0.45. [B, 1, H, W].
+pub fn census_penalty(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let dt = (census_transform(a)? - census_transform(b)?)?.sqr()?;
+    let ham = (&dt / (&dt + 0.1)?)?.sum_keepdim(1)?;
+    (ham.sqr()? + 1e-6)?.powf(0.45)
+}
+
+/// Pixels at least [`CENSUS_RADIUS`] from the image border and whose whole census window is
+/// valid in `mask` (0/1, [B, 1, H, W], no gradient): min-pooling the mask over 7x7.
+pub fn census_mask(mask: &Tensor) -> Result<Tensor> {
+    let r = CENSUS_RADIUS;
+    let k = 2 * r + 1;
+    // the padding counts as valid here; the explicit border factor below removes the 3 px border
+    let inv = (1.0 - mask.detach())?
+        .pad_with_zeros(2, r, r)?
+        .pad_with_zeros(3, r, r)?;
+    let (_, _, h, w) = mask.dims4()?;
+    let border = Tensor::ones((1, 1, h, w), mask.dtype(), mask.device())?
+        .narrow(2, r, h - 2 * r)?
+        .narrow(3, r, w - 2 * r)?
+        .pad_with_zeros(2, r, r)?
+        .pad_with_zeros(3, r, r)?;
+    let eroded = (1.0 - inv.max_pool2d_with_stride((k, k), (1, 1))?)?;
+    eroded.broadcast_mul(&border)
+}
+
+/// Census term of a left disparity: census of the left view against the right view warped by
+/// the disparity, Charbonnier of the soft Hamming distance, averaged over `valid` pixels after
+/// the census mask. Both views are standardised first (as the appearance term), which makes the
+/// term invariant to a gain and offset of either view.
+pub fn census_term(
+    left: &Tensor,
+    right: &Tensor,
+    disp: &Tensor,
+    valid: Option<&Tensor>,
+) -> Result<Tensor> {
+    let l = ((ops::standardize(left)? * (0.2 * 255.0))? + 0.5 * 255.0)?;
+    let r = ((ops::standardize(right)? * (0.2 * 255.0))? + 0.5 * 255.0)?;
+    let (warped, inside) = ops::warp_x(&r, disp)?;
+    let inside = inside.to_dtype(left.dtype())?;
+    let m = match valid {
+        Some(v) => (inside * v.detach())?,
+        None => inside,
+    };
+    masked_mean(&census_penalty(&l, &warped)?, &census_mask(&m)?)
+}
+
+/// Forward-backward consistency (SPEC §4): 1 where |d_l(x) - d_r(x - d_l(x))|^2 < tau and the
+/// match lies inside the right image, else 0; no gradient. `d_r` is the right view's disparity
+/// (from the network on the flipped, swapped pair, flipped back), both [B, 1, H, W].
+pub fn occlusion_mask(d_l: &Tensor, d_r: &Tensor, tau: f32) -> Result<Tensor> {
+    let d_l = d_l.detach();
+    let (dr_at, inside) = ops::warp_x(&d_r.detach(), &d_l)?;
+    let diff2 = (d_l - dr_at)?.sqr()?;
+    diff2.lt(tau as f64)?.to_dtype(inside.dtype())?.mul(&inside)
+}
 
 /// Reflection padding by one pixel on H and W (monodepth2's SSIM padding).
 fn reflect_pad1(x: &Tensor) -> Result<Tensor> {
@@ -86,6 +169,8 @@ pub struct LossParts {
     pub appearance: f32,
     /// Smoothness term value.
     pub smoothness: f32,
+    /// Census term value (0 when its weight is 0).
+    pub census: f32,
 }
 
 /// Area downsampling of [B, C, H, W] by an integer factor (H, W multiples of it).
@@ -109,6 +194,22 @@ pub fn unsupervised(
     cfg: &LossConfig,
     dmax: f32,
 ) -> Result<LossParts> {
+    unsupervised_masked(left, right, disp, None, cfg, dmax)
+}
+
+/// [`unsupervised`] with an optional non-occlusion mask [B, 1, H, W] (0/1) restricting the
+/// photometric terms, and the census term when `cfg.w_census` > 0. Without a mask and with no
+/// census weight it computes exactly what [`unsupervised`] always did.
+pub fn unsupervised_masked(
+    left: &Tensor,
+    right: &Tensor,
+    disp: &Tensor,
+    valid: Option<&Tensor>,
+    cfg: &LossConfig,
+    dmax: f32,
+) -> Result<LossParts> {
+    let raw_left = left;
+    let raw_right = right;
     // Compare radiometrically matched views: the two satellite images differ in gain and offset,
     // which plain L1 would count as error at the true disparity.
     let left = &((ops::standardize(left)? * 0.2)? + 0.5)?;
@@ -124,7 +225,11 @@ pub fn unsupervised(
         let d = (area_down(disp, f)? / f as f64)?;
         let (warped, inside) = ops::warp_x(&r, &d)?;
         let ap = appearance(&l, &warped, cfg.alpha)?.mean_keepdim(1)?;
-        let ap = masked_mean(&ap, &inside)?;
+        let mask = match valid {
+            Some(v) => (inside * area_down(&v.detach(), f)?)?,
+            None => inside,
+        };
+        let ap = masked_mean(&ap, &mask)?;
         ap_total = Some(match ap_total {
             None => ap,
             Some(t) => (t + ap)?,
@@ -135,12 +240,69 @@ pub fn unsupervised(
         .ok_or_else(|| candle_core::Error::Msg("image too small for the loss".into()))?
         / n as f64)?;
     let sm = smoothness(disp, left, dmax, cfg.edge_alpha)?;
-    let total = ((&ap * cfg.w_ap as f64)? + (&sm * cfg.w_sm as f64)?)?;
+    let mut total = ((&ap * cfg.w_ap as f64)? + (&sm * cfg.w_sm as f64)?)?;
+    let mut census = 0f32;
+    if cfg.w_census > 0.0 {
+        let c = census_term(raw_left, raw_right, disp, valid)?;
+        census = c.to_scalar::<f32>()?;
+        total = (total + (c * cfg.w_census as f64)?)?;
+    }
     Ok(LossParts {
         appearance: ap.to_scalar::<f32>()?,
         smoothness: sm.to_scalar::<f32>()?,
+        census,
         total,
     })
+}
+
+/// The loss of every stage of the cascade, weighted by `cfg.stage_weights` (coarse to fine, the
+/// last `stages.len()` entries; a single stage has weight 1 and is exactly [`unsupervised`]).
+/// With `right_stages` (the right view's per-stage disparities, flipped back) each stage is
+/// masked by forward-backward consistency with its `occ_tau`. Logged parts are those of the
+/// finest stage.
+pub fn cascade(
+    left: &Tensor,
+    right: &Tensor,
+    stages: &[StageOutput],
+    right_stages: Option<&[Tensor]>,
+    cfg: &LossConfig,
+    dmax: f32,
+) -> Result<LossParts> {
+    let n = stages.len();
+    let mut total: Option<Tensor> = None;
+    let mut last = None;
+    for (i, st) in stages.iter().enumerate() {
+        let tau_i = cfg.occ_tau.len().saturating_sub(n) + i;
+        let mask = match right_stages {
+            Some(r) => {
+                let tau = *cfg.occ_tau.get(tau_i).unwrap_or(&1.0);
+                Some(occlusion_mask(&st.disp, &r[i], tau)?)
+            }
+            None => None,
+        };
+        let parts = unsupervised_masked(left, right, &st.disp, mask.as_ref(), cfg, dmax)?;
+        let term = if n == 1 {
+            parts.total.clone()
+        } else {
+            let wi = cfg.stage_weights.len().saturating_sub(n) + i;
+            (&parts.total * *cfg.stage_weights.get(wi).unwrap_or(&1.0) as f64)?
+        };
+        total = Some(match total {
+            None => term,
+            Some(t) => (t + term)?,
+        });
+        last = Some(parts);
+    }
+    let last = last.ok_or_else(|| candle_core::Error::Msg("no stage outputs".into()))?;
+    Ok(LossParts {
+        total: total.expect("at least one stage"),
+        ..last
+    })
+}
+
+/// Fraction of pixels a mask keeps (for logging).
+pub fn mask_fraction(mask: &Tensor) -> Result<f32> {
+    mask.to_dtype(DType::F32)?.mean_all()?.to_scalar::<f32>()
 }
 
 #[cfg(test)]
@@ -181,10 +343,12 @@ mod tests {
     #[test]
     fn appearance_loss_is_lowest_at_the_true_disparity() {
         let dev = Device::Cpu;
-        let (w, h) = (48, 16);
-        // right(x) = f(x + 3), left(x) = f(x) = right(x - 3): true disparity +3
+        // 8 px: an integer shift at every pyramid level (1, 1/2, 1/4, 1/8), so the true
+        // disparity reconstructs exactly away from the borders
+        let (w, h) = (96, 32);
+        // right(x) = f(x + 8), left(x) = f(x) = right(x - 8): true disparity +8
         let left = Tensor::from_vec(textured(w, h, 0.0), (1, 1, h, w), &dev).unwrap();
-        let right = Tensor::from_vec(textured(w, h, 3.0), (1, 1, h, w), &dev).unwrap();
+        let right = Tensor::from_vec(textured(w, h, 8.0), (1, 1, h, w), &dev).unwrap();
         let cfg = LossConfig {
             w_sm: 0.0,
             ..Default::default()
@@ -195,12 +359,13 @@ mod tests {
                 .unwrap()
                 .appearance
         };
-        let best = at(3.0);
-        assert!(best < 1e-3, "{best}");
-        for d in [0.0, 1.0, 2.0, 4.0, 6.0, -3.0] {
-            assert!(at(d) > best + 0.01, "d={d}: {} vs {best}", at(d));
+        let best = at(8.0);
+        // only the SSIM windows touching the masked border see clamped samples
+        assert!(best < 0.01, "{best}");
+        for d in [0.0, 4.0, 6.0, 10.0, 12.0, -8.0] {
+            assert!(at(d) > best + 0.02, "d={d}: {} vs {best}", at(d));
         }
-        assert!(at(2.0) < at(0.0), "misalignment must grow the loss");
+        assert!(at(6.0) < at(2.0), "misalignment must grow the loss");
     }
 
     #[test]
@@ -261,6 +426,122 @@ mod tests {
             let fd = (eval(&p) - eval(&m)) / (2.0 * eps);
             assert!(
                 (fd - grad[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "i={i}: fd {fd} vs {}",
+                grad[i]
+            );
+        }
+    }
+
+    fn shifted_pair(w: usize, h: usize, shift: f32) -> (Tensor, Tensor) {
+        let dev = Device::Cpu;
+        // right(x) = f(x + shift), left(x) = f(x) = right(x - shift)
+        let l = Tensor::from_vec(textured(w, h, 0.0), (1, 1, h, w), &dev).unwrap();
+        let r = Tensor::from_vec(textured(w, h, shift), (1, 1, h, w), &dev).unwrap();
+        (l, r)
+    }
+
+    fn census_at(l: &Tensor, r: &Tensor, d: f32) -> f32 {
+        let disp = Tensor::full(d, l.dims4().unwrap(), l.device()).unwrap();
+        census_term(l, r, &disp, None)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn census_is_zero_at_the_true_disparity_and_grows_with_misalignment() {
+        let (l, r) = shifted_pair(48, 24, 3.0);
+        let best = census_at(&l, &r, 3.0);
+        // the Charbonnier's floor (0 + 0.001^2)^0.45 = 0.002 is the "zero" of this penalty
+        assert!(best < 2.1e-3, "{best}");
+        let mut prev = best;
+        for d in [2.5f32, 2.0, 1.0, 0.0] {
+            let v = census_at(&l, &r, d);
+            assert!(v > prev, "d={d}: {v} vs {prev}");
+            prev = v;
+        }
+        assert!(census_at(&l, &r, 5.0) > best + 0.5);
+    }
+
+    #[test]
+    fn census_ignores_gain_and_offset_of_one_view() {
+        let (l, r) = shifted_pair(48, 24, 3.0);
+        let r2 = ((&r * 0.55).unwrap() + 0.3).unwrap();
+        for d in [3.0f32, 1.0, -2.0] {
+            let a = census_at(&l, &r, d);
+            let b = census_at(&l, &r2, d);
+            // standardisation divides by (std + 1e-3): exact up to that regulariser
+            assert!((a - b).abs() <= 1e-2 * a.max(1e-2), "d={d}: {a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn occlusion_mask_keeps_consistent_pixels_only() {
+        let dev = Device::Cpu;
+        let dl = Tensor::full(2f32, (1, 1, 4, 16), &dev).unwrap();
+        let dr = Tensor::full(2f32, (1, 1, 4, 16), &dev).unwrap();
+        let m: Vec<f32> = occlusion_mask(&dl, &dr, 1.0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        // x - 2 < 0 falls outside the right image for x = 0, 1
+        assert_eq!(&m[..4], &[0., 0., 1., 1.]);
+        assert!(m[2..16].iter().all(|&v| v == 1.0));
+        let dr_bad = Tensor::full(4f32, (1, 1, 4, 16), &dev).unwrap();
+        let s = occlusion_mask(&dl, &dr_bad, 1.0)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(s, 0.0);
+        // the same gap passes a looser threshold (4 < 5)
+        let s = occlusion_mask(&dl, &dr_bad, 5.0)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(s > 0.0);
+    }
+
+    #[test]
+    fn census_gradient_matches_finite_difference() {
+        let dev = Device::Cpu;
+        let (w, h) = (10, 9);
+        let a = Tensor::from_vec(textured(w, h, 0.0), (1, 1, h, w), &dev)
+            .unwrap()
+            .to_dtype(candle_core::DType::F64)
+            .unwrap();
+        let a = (a * 255.0).unwrap();
+        let base: Vec<f64> = textured(w, h, 0.9)
+            .iter()
+            .map(|&v| v as f64 * 255.0)
+            .collect();
+        let bv =
+            Var::from_tensor(&Tensor::from_vec(base.clone(), (1, 1, h, w), &dev).unwrap()).unwrap();
+        let eval = |t: &Tensor| census_penalty(&a, t).unwrap().sum_all().unwrap();
+        let g = eval(bv.as_tensor()).backward().unwrap();
+        let grad: Vec<f64> = g
+            .get(&bv)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for i in [0usize, 13, 44, 89] {
+            let e = 1e-5;
+            let at = |delta: f64| {
+                let mut v = base.clone();
+                v[i] += delta;
+                let t = Tensor::from_vec(v, (1, 1, h, w), &dev).unwrap();
+                eval(&t).to_scalar::<f64>().unwrap()
+            };
+            let fd = (at(e) - at(-e)) / (2.0 * e);
+            assert!(
+                (fd - grad[i]).abs() < 1e-5 * (1.0 + fd.abs()),
                 "i={i}: fd {fd} vs {}",
                 grad[i]
             );

@@ -119,6 +119,9 @@ enum Cmd {
         /// Also time candle inference at these sides (comma-separated, e.g. 512,1024).
         #[arg(long)]
         infer: Option<String>,
+        /// Also time every convolution shape of each preset, project kernels vs candle built-in.
+        #[arg(long)]
+        layers: bool,
     },
     /// Metrics of a constant-disparity prediction (a reference for a model's figures).
     Baseline {
@@ -266,14 +269,34 @@ fn run(cli: Cli) -> Result<()> {
             batch,
             iters,
             infer,
+            layers,
         } => {
-            println!("threads: {}", candle_core::utils::get_num_threads());
+            let backend = if cbem::ops::candle_convs() {
+                "candle built-in (CBEM_CONV=candle)"
+            } else {
+                "cbem-kernels"
+            };
+            println!(
+                "threads: {}, convolutions: {backend}",
+                candle_core::utils::get_num_threads()
+            );
             for p in presets.split(',') {
                 let t = cbem::bench::train_step(p, crop, batch, iters)?;
                 println!(
                     "train step {p:>6} crop {crop} batch {batch}: step {:.3}s (forward {:.3}s, backward {:.3}s, adam {:.3}s) medians of {iters}",
                     t.step, t.forward, t.backward, t.optim
                 );
+                if layers {
+                    println!("| layer | input | weight | stride | GFLOP | fwd ms | fwd+bwd ms | candle fwd ms | candle fwd+bwd ms | fwd+bwd speed-up |");
+                    println!("|---|---|---|---|---|---|---|---|---|---|");
+                    for r in cbem::bench::layer_table(p, crop, batch, iters)? {
+                        println!(
+                            "| {} | {:?} | {:?} | {} | {:.3} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1}x |",
+                            r.layer, r.input, r.weight, r.stride, r.gflop, r.fwd_ms, r.fwd_bwd_ms,
+                            r.candle_fwd_ms, r.candle_fwd_bwd_ms, r.candle_fwd_bwd_ms / r.fwd_bwd_ms
+                        );
+                    }
+                }
                 if let Some(sides) = &infer {
                     for s in sides.split(',') {
                         let side: usize = s

@@ -1,14 +1,16 @@
 //! The core stereo model: shared multi-scale features, a concatenation + group-wise correlation
 //! cost volume over the signed disparity range, 3-D aggregation and soft-argmin with uncertainty.
 
-use crate::config::ModelConfig;
-use crate::nn::{self, act, Act, Conv2d, Conv3d, Emit, EmitResult};
+use crate::config::{ModelConfig, RefineConfig};
+use crate::nn::{self, act, Act, Conv2d, Conv3d, ConvTranspose3d, Emit, EmitResult};
 use crate::ops;
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use cbem_export::{Dim, GraphBuilder};
+use cbem_export::{Attr, Dim, GraphBuilder};
 
-/// Shared feature extractor (a small UNet): encoder to 1/16, decoder back to 1/8.
+/// Shared feature extractor (a small UNet): encoder to 1/16, decoder back to 1/8, and for the
+/// cascade on to 1/4 and 1/2, with group-correlation and concatenation heads at each stage's
+/// resolution.
 #[derive(Debug, Clone)]
 pub struct FeatureNet {
     enc: Vec<(Act<Conv2d>, Act<Conv2d>)>,
@@ -16,7 +18,21 @@ pub struct FeatureNet {
     fuse8: Act<Conv2d>,
     gwc: Conv2d,
     concat: Conv2d,
+    dec: Vec<DecoderLevel>,
 }
+
+/// One extra decoder level of the cascade: nearest x2 up + conv, concat skip, conv, heads.
+#[derive(Debug, Clone)]
+struct DecoderLevel {
+    up: Act<Conv2d>,
+    fuse: Act<Conv2d>,
+    gwc: Conv2d,
+    concat: Conv2d,
+}
+
+/// Features of one view at one stage's resolution: (unit-norm correlation features,
+/// concatenation features).
+pub type StageFeatures = (Tensor, Tensor);
 
 impl FeatureNet {
     /// Builds the extractor under `vb` ("feat").
@@ -34,13 +50,88 @@ impl FeatureNet {
         let fuse8 = act(nn::conv2d(vb.pp("fuse8"), 2 * c[2], c[2], 3, 1)?);
         let gwc = nn::conv2d(vb.pp("gwc"), c[2], c[2], 3, 1)?;
         let concat = nn::conv2d(vb.pp("concat"), c[2], cfg.concat_channels, 1, 1)?;
+        // decoder levels of the refinement stages: 1/4 (skip of enc1), then 1/2 (skip of enc0)
+        let mut dec = Vec::new();
+        let mut cin = c[2];
+        for (i, r) in cfg.refine.iter().enumerate() {
+            let f = ModelConfig::STAGE1_SCALE >> (i + 1);
+            let co = c[1 - i];
+            dec.push(DecoderLevel {
+                up: act(nn::conv2d(vb.pp(format!("up{}", 2 * f)), cin, co, 3, 1)?),
+                fuse: act(nn::conv2d(vb.pp(format!("fuse{f}")), 2 * co, co, 3, 1)?),
+                gwc: nn::conv2d(vb.pp(format!("gwc{f}")), co, r.gwc_channels, 3, 1)?,
+                concat: nn::conv2d(vb.pp(format!("concat{f}")), co, r.concat_channels, 1, 1)?,
+            });
+            cin = co;
+        }
         Ok(FeatureNet {
             enc,
             up16,
             fuse8,
             gwc,
             concat,
+            dec,
         })
+    }
+
+    /// Features of every stage, coarse to fine: stage 1 at 1/8 as [`FeatureNet::forward`], then
+    /// one pair per decoder level (1/4, 1/2).
+    pub fn forward_levels(&self, x: &Tensor) -> Result<Vec<StageFeatures>> {
+        let mut skips = Vec::new();
+        let mut h = x.clone();
+        for (down, conv) in &self.enc {
+            h = conv.forward(&down.forward(&h)?)?;
+            skips.push(h.clone());
+        }
+        let u = self.up16.forward(&nn::upsample2(&skips[3])?)?;
+        let mut f = self.fuse8.forward(&Tensor::cat(&[&u, &skips[2]], 1)?)?;
+        let mut out = vec![(
+            ops::l2_normalize(&self.gwc.forward(&f)?)?,
+            self.concat.forward(&f)?,
+        )];
+        for (i, lv) in self.dec.iter().enumerate() {
+            let u = lv.up.forward(&nn::upsample2(&f)?)?;
+            f = lv.fuse.forward(&Tensor::cat(&[&u, &skips[1 - i]], 1)?)?;
+            out.push((
+                ops::l2_normalize(&lv.gwc.forward(&f)?)?,
+                lv.concat.forward(&f)?,
+            ));
+        }
+        Ok(out)
+    }
+
+    /// ONNX emission of [`FeatureNet::forward_levels`].
+    pub fn emit_levels(
+        &self,
+        g: &mut GraphBuilder,
+        x: &str,
+    ) -> cbem_export::Result<Vec<(String, String)>> {
+        let mut skips = Vec::new();
+        let mut h = x.to_string();
+        for (down, conv) in &self.enc {
+            let d = down.emit(g, &h)?;
+            h = conv.emit(g, &d)?;
+            skips.push(h.clone());
+        }
+        let up = nn::emit_upsample2(g, &skips[3]);
+        let u = self.up16.emit(g, &up)?;
+        let cat = g.concat(&[&u, &skips[2]], 1);
+        let mut f = self.fuse8.emit(g, &cat)?;
+        let gw = self.gwc.emit(g, &f)?;
+        let gn = ops::emit_l2_normalize(g, &gw);
+        let cc = self.concat.emit(g, &f)?;
+        let mut out = vec![(gn, cc)];
+        for (i, lv) in self.dec.iter().enumerate() {
+            let up = nn::emit_upsample2(g, &f);
+            let u = lv.up.emit(g, &up)?;
+            let cat = g.concat(&[&u, &skips[1 - i]], 1);
+            f = lv.fuse.emit(g, &cat)?;
+            let gw = lv.gwc.emit(g, &f)?;
+            let gn = ops::emit_l2_normalize(g, &gw);
+            let cc = lv.concat.emit(g, &f)?;
+            out.push((gn, cc));
+        }
+        Ok(out)
     }
 
     /// Standardised image [B, 1, H, W] -> (group-correlation features, concatenation features)
@@ -149,6 +240,266 @@ impl Aggregation {
     }
 }
 
+/// 3-D hourglass (SPEC §3): two stride-2 convolutions down (C -> 2C -> 4C), two transposed
+/// convolutions back up with 1x1x1 skips; D, H and W must be divisible by 4.
+#[derive(Debug, Clone)]
+pub struct Hourglass {
+    down1: Act<Conv3d>,
+    conv2: Act<Conv3d>,
+    down3: Act<Conv3d>,
+    conv4: Act<Conv3d>,
+    up5: ConvTranspose3d,
+    redir2: Conv3d,
+    up6: ConvTranspose3d,
+    redir1: Conv3d,
+    alpha: f32,
+}
+
+impl Hourglass {
+    /// Builds an hourglass of width `c` under `vb`.
+    pub fn new(vb: VarBuilder, c: usize) -> Result<Self> {
+        Ok(Hourglass {
+            down1: act(nn::conv3d_strided(vb.pp("down1"), c, 2 * c, 3, 2)?),
+            conv2: act(nn::conv3d(vb.pp("conv2"), 2 * c, 2 * c, 3)?),
+            down3: act(nn::conv3d_strided(vb.pp("down3"), 2 * c, 4 * c, 3, 2)?),
+            conv4: act(nn::conv3d(vb.pp("conv4"), 4 * c, 4 * c, 3)?),
+            up5: nn::conv_transpose3d(vb.pp("up5"), 4 * c, 2 * c)?,
+            redir2: nn::conv3d(vb.pp("redir2"), 2 * c, 2 * c, 1)?,
+            up6: nn::conv_transpose3d(vb.pp("up6"), 2 * c, c)?,
+            redir1: nn::conv3d(vb.pp("redir1"), c, c, 1)?,
+            alpha: ModelConfig::LEAKY,
+        })
+    }
+
+    /// [B, C, D, H, W] -> [B, C, D, H, W].
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let c2 = self.conv2.forward(&self.down1.forward(x)?)?;
+        let c4 = self.conv4.forward(&self.down3.forward(&c2)?)?;
+        let c5 = ops::leaky(
+            &(self.up5.forward(&c4)? + self.redir2.forward(&c2)?)?,
+            self.alpha,
+        )?;
+        ops::leaky(
+            &(self.up6.forward(&c5)? + self.redir1.forward(x)?)?,
+            self.alpha,
+        )
+    }
+
+    /// ONNX emission of [`Hourglass::forward`].
+    pub fn emit(&self, g: &mut GraphBuilder, x: &str) -> EmitResult {
+        let t = self.down1.emit(g, x)?;
+        let c2 = self.conv2.emit(g, &t)?;
+        let t = self.down3.emit(g, &c2)?;
+        let c4 = self.conv4.emit(g, &t)?;
+        let u5 = self.up5.emit(g, &c4)?;
+        let r2 = self.redir2.emit(g, &c2)?;
+        let s5 = g.add(&u5, &r2);
+        let c5 = g.leaky_relu(&s5, self.alpha);
+        let u6 = self.up6.emit(g, &c5)?;
+        let r1 = self.redir1.emit(g, x)?;
+        let s6 = g.add(&u6, &r1);
+        Ok(g.leaky_relu(&s6, self.alpha))
+    }
+}
+
+/// Aggregation of a refinement stage: conv3d + residual block, hourglasses, head.
+#[derive(Debug, Clone)]
+pub struct RefineAggregation {
+    stem: Act<Conv3d>,
+    res: (Act<Conv3d>, Conv3d),
+    hourglasses: Vec<Hourglass>,
+    head: (Act<Conv3d>, Conv3d),
+    alpha: f32,
+}
+
+impl RefineAggregation {
+    /// Builds the aggregation under `vb` ("agg2", "agg3").
+    pub fn new(vb: VarBuilder, cin: usize, rc: &RefineConfig) -> Result<Self> {
+        let a = rc.agg_channels;
+        Ok(RefineAggregation {
+            stem: act(nn::conv3d(vb.pp("stem0"), cin, a, 3)?),
+            res: (
+                act(nn::conv3d(vb.pp("res0.a"), a, a, 3)?),
+                nn::conv3d(vb.pp("res0.b"), a, a, 3)?,
+            ),
+            hourglasses: (0..rc.hourglasses)
+                .map(|i| Hourglass::new(vb.pp(format!("hg{i}")), a))
+                .collect::<Result<_>>()?,
+            head: (
+                act(nn::conv3d(vb.pp("head0"), a, a, 3)?),
+                nn::conv3d(vb.pp("head1"), a, 1, 3)?,
+            ),
+            alpha: ModelConfig::LEAKY,
+        })
+    }
+
+    /// Zero planes appended to D so the hourglasses halve it twice; H and W already are
+    /// multiples of 4 (the input is padded to 32, the finest stage is at 1/2).
+    fn d_pad(d: usize) -> usize {
+        (4 - d % 4) % 4
+    }
+
+    /// Volume [B, C, D, H, W] -> cost [B, D, H, W].
+    pub fn forward(&self, v: &Tensor) -> Result<Tensor> {
+        let d = v.dim(2)?;
+        let h0 = self.stem.forward(v)?;
+        let r = self.res.1.forward(&self.res.0.forward(&h0)?)?;
+        let mut h = ops::leaky(&(h0 + r)?, self.alpha)?;
+        let pd = Self::d_pad(d);
+        if !self.hourglasses.is_empty() && pd > 0 {
+            h = h.pad_with_zeros(2, 0, pd)?;
+        }
+        for hg in &self.hourglasses {
+            h = hg.forward(&h)?;
+        }
+        if !self.hourglasses.is_empty() && pd > 0 {
+            h = h.narrow(2, 0, d)?;
+        }
+        let c = self.head.1.forward(&self.head.0.forward(&h)?)?;
+        c.squeeze(1)
+    }
+
+    /// ONNX emission of [`RefineAggregation::forward`]; `d` is the static number of hypotheses.
+    pub fn emit(&self, g: &mut GraphBuilder, v: &str, d: usize) -> EmitResult {
+        let h0 = self.stem.emit(g, v)?;
+        let t = self.res.0.emit(g, &h0)?;
+        let r = self.res.1.emit(g, &t)?;
+        let sum = g.add(&h0, &r);
+        let mut h = g.leaky_relu(&sum, self.alpha);
+        let pd = Self::d_pad(d) as i64;
+        let padded = !self.hourglasses.is_empty() && pd > 0;
+        if padded {
+            let p = g.const_i64(&[0, 0, 0, 0, 0, 0, 0, pd, 0, 0]);
+            h = g.node("Pad", &[&h, &p], vec![Attr::Str("mode", "constant".into())]);
+        }
+        for hg in &self.hourglasses {
+            h = hg.emit(g, &h)?;
+        }
+        if padded {
+            h = g.slice(&h, &[0], &[d as i64], &[2]);
+        }
+        let t = self.head.0.emit(g, &h)?;
+        let c = self.head.1.emit(g, &t)?;
+        Ok(g.squeeze(&c, &[1]))
+    }
+}
+
+/// A refinement stage: per-pixel range from the previous stage, float hypotheses, warped
+/// features, cost volume, aggregation and soft-argmin.
+#[derive(Debug, Clone)]
+pub struct RefineStage {
+    rc: RefineConfig,
+    agg: RefineAggregation,
+    s: Tensor,
+    eps: Tensor,
+    path: String,
+    lim: f32,
+}
+
+impl RefineStage {
+    /// Builds the stage at downsampling factor `scale`; weights under "agg{k}" and the range
+    /// scalars under "range{k}.s" / "range{k}.eps" (k = stage number, 2 or 3), both initially 0.
+    pub fn new(
+        vb: VarBuilder,
+        k: usize,
+        scale: usize,
+        rc: &RefineConfig,
+        dmax: f32,
+    ) -> Result<Self> {
+        let cin = rc.groups + 2 * rc.concat_channels + 1;
+        let agg = RefineAggregation::new(vb.pp(format!("agg{k}")), cin, rc)?;
+        let rv = vb.pp(format!("range{k}"));
+        let s = rv.get_with_hints(1, "s", candle_nn::Init::Const(0.0))?;
+        let eps = rv.get_with_hints(1, "eps", candle_nn::Init::Const(0.0))?;
+        Ok(RefineStage {
+            rc: rc.clone(),
+            agg,
+            s,
+            eps,
+            path: rv.prefix(),
+            lim: dmax / scale as f32,
+        })
+    }
+
+    /// The cost volume [B, G + 2 cc + 1, D, H, W] for given hypotheses [B, D, H, W]: group
+    /// correlation, left concat features, warped right concat features, hypothesis / lim.
+    pub fn volume(&self, fl: &StageFeatures, fr: &StageFeatures, hyps: &Tensor) -> Result<Tensor> {
+        let cg = self.rc.gwc_channels;
+        let cc = self.rc.concat_channels;
+        let right = Tensor::cat(&[&fr.0, &fr.1], 1)?;
+        let wr = ops::warp_features(&right, hyps)?;
+        let gc = ops::group_corr5(&fl.0.unsqueeze(2)?, &wr.narrow(1, 0, cg)?, self.rc.groups)?;
+        let (b, dn, h, w) = hyps.dims4()?;
+        let cl = fl.1.unsqueeze(2)?.broadcast_as((b, cc, dn, h, w))?;
+        let hv = (hyps / self.lim as f64)?.unsqueeze(1)?;
+        Tensor::cat(&[&gc, &cl, &wr.narrow(1, cg, cc)?, &hv], 1)
+    }
+
+    /// Previous estimate and uncertainty ([B, 1, h, w], previous-scale pixels) -> this stage's
+    /// (d_hat, sigma) at twice the resolution in this stage's pixels.
+    pub fn forward(
+        &self,
+        fl: &StageFeatures,
+        fr: &StageFeatures,
+        d_prev: &Tensor,
+        sigma_prev: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let hyps = ops::refine_hypotheses(
+            d_prev,
+            sigma_prev,
+            &self.s,
+            &self.eps,
+            self.rc.hypotheses,
+            self.lim,
+        )?;
+        let v = self.volume(fl, fr, &hyps)?;
+        let cost = self.agg.forward(&v)?;
+        ops::soft_argmin_pixel(&cost, &hyps)
+    }
+
+    /// ONNX emission of [`RefineStage::forward`].
+    pub fn emit(
+        &self,
+        g: &mut GraphBuilder,
+        fl: &(String, String),
+        fr: &(String, String),
+        d_prev: &str,
+        sigma_prev: &str,
+    ) -> cbem_export::Result<(String, String)> {
+        let s = g.weight_tensor(&format!("{}.s", self.path), &self.s)?;
+        let eps = g.weight_tensor(&format!("{}.eps", self.path), &self.eps)?;
+        let n = self.rc.hypotheses;
+        let hyps = ops::emit_refine_hypotheses(g, d_prev, sigma_prev, &s, &eps, n, self.lim);
+        let cg = self.rc.gwc_channels;
+        let cc = self.rc.concat_channels;
+        let right = g.concat(&[&fr.0, &fr.1], 1);
+        let wr = ops::emit_warp_features(g, &right, &hyps, cg + cc, n);
+        let wg = g.slice(&wr, &[0], &[cg as i64], &[1]);
+        let wc = g.slice(&wr, &[cg as i64], &[(cg + cc) as i64], &[1]);
+        let glu = g.unsqueeze(&fl.0, &[2]);
+        let gc = ops::emit_group_corr5(g, &glu, &wg, cg, self.rc.groups);
+        let clu = g.unsqueeze(&fl.1, &[2]);
+        let over_d = g.const_i64(&[1, 1, n as i64, 1, 1]);
+        let cl = g.node("Expand", &[&clu, &over_d], vec![]);
+        let hv = g.mul_scalar(&hyps, 1.0 / self.lim);
+        let hv = g.unsqueeze(&hv, &[1]);
+        let v = g.concat(&[&gc, &cl, &wc, &hv], 1);
+        let cost = self.agg.emit(g, &v, n)?;
+        Ok(ops::emit_soft_argmin_pixel(g, &cost, &hyps))
+    }
+}
+
+/// One stage's output, brought to input resolution.
+#[derive(Debug, Clone)]
+pub struct StageOutput {
+    /// Downsampling factor the stage works at (8, 4, 2).
+    pub scale: usize,
+    /// Its disparity upsampled to input resolution, pixels, [B, 1, H, W].
+    pub disp: Tensor,
+    /// Its uncertainty, upsampled likewise, pixels, [B, 1, H, W].
+    pub sigma: Tensor,
+}
+
 /// What the core model returns for a batch of pairs.
 #[derive(Debug, Clone)]
 pub struct CoreOutput {
@@ -158,14 +509,18 @@ pub struct CoreOutput {
     pub sigma: Tensor,
     /// Stage-1 disparity at 1/8, in full-resolution pixels, [B, 1, H/8, W/8] (of the padded size).
     pub disp_coarse: Tensor,
+    /// Every stage's output, coarse to fine; the last one is `disp` / `sigma`.
+    pub stages: Vec<StageOutput>,
 }
 
-/// The core model (stage 1 of the cascade).
+/// The core model: stage 1 at 1/8 over the whole signed range, then (with `stages = 3`) the
+/// refinement stages at 1/4 and 1/2.
 #[derive(Debug, Clone)]
 pub struct CoreModel {
     cfg: ModelConfig,
     feat: FeatureNet,
     agg: Aggregation,
+    refine: Vec<RefineStage>,
 }
 
 impl CoreModel {
@@ -176,11 +531,24 @@ impl CoreModel {
         let feat = FeatureNet::new(vb.pp("feat"), cfg)?;
         let vol_ch = cfg.groups + 2 * cfg.concat_channels;
         let agg = Aggregation::new(vb.pp("agg1"), vol_ch, cfg)?;
+        let scales = cfg.stage_scales();
+        let refine = cfg
+            .refine
+            .iter()
+            .enumerate()
+            .map(|(i, rc)| RefineStage::new(vb.clone(), i + 2, scales[i + 1], rc, cfg.dmax))
+            .collect::<Result<_>>()?;
         Ok(CoreModel {
             cfg: cfg.clone(),
             feat,
             agg,
+            refine,
         })
+    }
+
+    /// The refinement stages (empty for a single-stage model).
+    pub fn refine_stages(&self) -> &[RefineStage] {
+        &self.refine
     }
 
     /// The model's configuration.
@@ -199,28 +567,44 @@ impl CoreModel {
         let m = ModelConfig::SIZE_MULTIPLE;
         let l = ops::pad_to_multiple(&ops::standardize(left)?, m)?;
         let r = ops::pad_to_multiple(&ops::standardize(right)?, m)?;
-        let (fl, cl) = self.feat.forward(&l)?;
-        let (fr, cr) = self.feat.forward(&r)?;
+        let fl = self.feat.forward_levels(&l)?;
+        let fr = self.feat.forward_levels(&r)?;
+        let (cl, fl0) = (&fl[0].1, &fl[0].0);
+        let (cr, fr0) = (&fr[0].1, &fr[0].0);
         let mut slices = Vec::new();
         for s in self.cfg.stage1_shifts() {
-            let gc = ops::group_corr(&fl, &ops::shift_x(&fr, s)?, self.cfg.groups)?;
-            slices.push(Tensor::cat(&[&gc, &cl, &ops::shift_x(&cr, s)?], 1)?);
+            let gc = ops::group_corr(fl0, &ops::shift_x(fr0, s)?, self.cfg.groups)?;
+            slices.push(Tensor::cat(&[&gc, cl, &ops::shift_x(cr, s)?], 1)?);
         }
         let volume = Tensor::stack(&slices, 2)?;
         let cost = self.agg.forward(&volume)?;
-        let (d, sigma) = ops::soft_argmin(&cost, &self.hypotheses(left.device())?)?;
+        let (mut d, mut sigma) = ops::soft_argmin(&cost, &self.hypotheses(left.device())?)?;
         let f = ModelConfig::STAGE1_SCALE;
-        let disp_coarse = (d * f as f64)?;
-        let disp = ops::upsample_bilinear(&disp_coarse, f)?
-            .narrow(2, 0, h)?
-            .narrow(3, 0, w)?;
-        let sigma = (ops::upsample_bilinear(&sigma, f)? * f as f64)?
-            .narrow(2, 0, h)?
-            .narrow(3, 0, w)?;
+        let disp_coarse = (&d * f as f64)?;
+        let full = |d: &Tensor, sigma: &Tensor, f: usize| -> Result<StageOutput> {
+            let disp = ops::upsample_bilinear(&(d * f as f64)?, f)?
+                .narrow(2, 0, h)?
+                .narrow(3, 0, w)?;
+            let sigma = (ops::upsample_bilinear(sigma, f)? * f as f64)?
+                .narrow(2, 0, h)?
+                .narrow(3, 0, w)?;
+            Ok(StageOutput {
+                scale: f,
+                disp,
+                sigma,
+            })
+        };
+        let mut stages = vec![full(&d, &sigma, f)?];
+        for (i, st) in self.refine.iter().enumerate() {
+            (d, sigma) = st.forward(&fl[i + 1], &fr[i + 1], &d, &sigma)?;
+            stages.push(full(&d, &sigma, f >> (i + 1))?);
+        }
+        let last = stages.last().expect("at least stage 1").clone();
         Ok(CoreOutput {
-            disp,
-            sigma,
+            disp: last.disp,
+            sigma: last.sigma,
             disp_coarse,
+            stages,
         })
     }
 
@@ -239,8 +623,10 @@ impl CoreModel {
         let r = ops::emit_pad_to_multiple(&mut g, &sr, m);
         g.pop_scope();
         g.push_scope("feat");
-        let (fl, cl) = self.feat.emit(&mut g, &l)?;
-        let (fr, cr) = self.feat.emit(&mut g, &r)?;
+        let fls = self.feat.emit_levels(&mut g, &l)?;
+        let frs = self.feat.emit_levels(&mut g, &r)?;
+        let (fl, cl) = fls[0].clone();
+        let (fr, cr) = frs[0].clone();
         g.pop_scope();
         g.push_scope("volume");
         let mut slices = Vec::new();
@@ -265,8 +651,16 @@ impl CoreModel {
         g.pop_scope();
         g.push_scope("head");
         let hyps: Vec<f32> = self.cfg.stage1_shifts().iter().map(|&s| s as f32).collect();
-        let (d, sigma) = ops::emit_soft_argmin(&mut g, &cost, &hyps);
-        let f = ModelConfig::STAGE1_SCALE;
+        let (mut d, mut sigma) = ops::emit_soft_argmin(&mut g, &cost, &hyps);
+        g.pop_scope();
+        let mut f = ModelConfig::STAGE1_SCALE;
+        for (i, st) in self.refine.iter().enumerate() {
+            g.push_scope(&format!("stage{}", i + 2));
+            (d, sigma) = st.emit(&mut g, &fls[i + 1], &frs[i + 1], &d, &sigma)?;
+            g.pop_scope();
+            f /= 2;
+        }
+        g.push_scope("head");
         let dc = g.mul_scalar(&d, f as f32);
         let du = ops::emit_upsample_bilinear(&mut g, &dc, f);
         let disp = ops::emit_crop_like(&mut g, &du, &left);
@@ -306,6 +700,55 @@ mod tests {
         let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
         assert!(
             names.iter().any(|n| n == "feat.enc0.down.weight"),
+            "{names:?}"
+        );
+    }
+
+    #[test]
+    fn cascade_keeps_input_size_and_returns_every_stage() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let cfg = ModelConfig::preset("tiny3").unwrap();
+        let m = CoreModel::new(vb, &cfg).unwrap();
+        let l = Tensor::rand(0f32, 1., (2, 1, 45, 70), &dev).unwrap();
+        let r = Tensor::rand(0f32, 1., (2, 1, 45, 70), &dev).unwrap();
+        let o = m.forward(&l, &r).unwrap();
+        assert_eq!(o.stages.len(), 3);
+        for (st, f) in o.stages.iter().zip([8, 4, 2]) {
+            assert_eq!(st.scale, f);
+            assert_eq!(st.disp.dims(), &[2, 1, 45, 70]);
+            assert_eq!(st.sigma.dims(), &[2, 1, 45, 70]);
+        }
+        let d: Vec<f32> = o.disp.flatten_all().unwrap().to_vec1().unwrap();
+        assert!(d
+            .iter()
+            .all(|v| v.is_finite() && *v >= -cfg.dmax && *v <= cfg.dmax));
+        let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+        for n in [
+            "range2.s",
+            "range3.eps",
+            "agg3.hg0.up6.weight",
+            "feat.gwc2.weight",
+        ] {
+            assert!(names.iter().any(|x| x == n), "{n} missing: {names:?}");
+        }
+    }
+
+    #[test]
+    fn single_stage_presets_have_no_refinement_weights() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let cfg = ModelConfig::preset("tiny").unwrap();
+        let _m = CoreModel::new(vb, &cfg).unwrap();
+        let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+        assert!(
+            names.iter().all(|n| n.starts_with("feat.enc")
+                || n.starts_with("agg1.")
+                || ["feat.up16", "feat.fuse8", "feat.gwc.", "feat.concat."]
+                    .iter()
+                    .any(|p| n.starts_with(p))),
             "{names:?}"
         );
     }

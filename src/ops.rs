@@ -7,6 +7,25 @@
 use candle_core::{DType, Result, Tensor, D};
 use cbem_export::{Attr, GraphBuilder};
 
+/// Which convolution implementation the model uses: the project's kernels (default) or candle's
+/// built-in conv2d (with conv3d as depth taps stacked into one conv2d), kept as the "before"
+/// column of `cbem bench`. Chosen once per process from `CBEM_CONV=candle`.
+pub fn candle_convs() -> bool {
+    static CANDLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *CANDLE.get_or_init(|| std::env::var("CBEM_CONV").is_ok_and(|v| v == "candle"))
+}
+
+fn add_bias(y: Tensor, b: Option<&Tensor>, rank: usize) -> Result<Tensor> {
+    match b {
+        None => Ok(y),
+        Some(b) => {
+            let mut shape = vec![1usize; rank];
+            shape[1] = b.dim(0)?;
+            y.broadcast_add(&b.reshape(shape)?)
+        }
+    }
+}
+
 /// 2-D convolution, NCHW, zero padding, optional bias: the single entry point for every 2-D conv
 /// of the model. It runs the project's CPU kernels (`cbem-kernels`: implicit GEMM forward and
 /// GEMM-class gradients as candle custom ops), many times faster than candle's own conv2d and
@@ -18,6 +37,9 @@ pub fn conv2d(
     stride: usize,
     pad: usize,
 ) -> Result<Tensor> {
+    if candle_convs() {
+        return add_bias(x.conv2d(w, pad, stride, 1, 1)?, b, 4);
+    }
     cbem_kernels::conv2d(x, w, b, cbem_kernels::Conv2dParams::new(stride, pad))
 }
 
@@ -30,7 +52,35 @@ pub fn conv3d(
     stride: usize,
     pad: usize,
 ) -> Result<Tensor> {
+    if candle_convs() && stride == 1 {
+        return add_bias(conv3d_stacked(x, w, pad)?, b, 5);
+    }
     cbem_kernels::conv3d(x, w, b, cbem_kernels::Conv3dParams::new(stride, pad))
+}
+
+/// Stride-1 conv3d from candle's conv2d: the kd depth-shifted slices of the input stacked into
+/// channels (SPEC §8). Exact, but slow; the reference path of `CBEM_CONV=candle`.
+pub(crate) fn conv3d_stacked(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
+    let (b, c, d, h, wd) = x.dims5()?;
+    let (o, ci, kd, kh, kw) = w.dims5()?;
+    let xp = if pad > 0 {
+        x.pad_with_zeros(2, pad, pad)?
+    } else {
+        x.clone()
+    };
+    let dout = d + 2 * pad + 1 - kd;
+    let taps: Vec<Tensor> = (0..kd)
+        .map(|k| xp.narrow(2, k, dout))
+        .collect::<Result<_>>()?;
+    let stacked = Tensor::stack(&taps, 2)?
+        .permute(vec![0usize, 3, 1, 2, 4, 5])?
+        .contiguous()?
+        .reshape((b * dout, c * kd, h, wd))?;
+    let y = stacked.conv2d(&w.reshape((o, ci * kd, kh, kw))?, pad, 1, 1, 1)?;
+    let (_, _, ho, wo) = y.dims4()?;
+    y.reshape((b, dout, o, ho, wo))?
+        .permute((0, 2, 1, 3, 4))?
+        .contiguous()
 }
 
 /// LeakyReLU with the model's slope.
@@ -719,6 +769,24 @@ mod tests {
     }
 
     #[test]
+    fn stacked_conv3d_reference_matches_the_kernels() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1., (1, 4, 6, 5, 7), &dev).unwrap();
+        let w = Tensor::randn(0f32, 1., (3, 4, 3, 3, 3), &dev).unwrap();
+        let a = conv3d_stacked(&x, &w, 1).unwrap();
+        let b = cbem_kernels::conv3d(&x, &w, None, cbem_kernels::Conv3dParams::new(1, 1)).unwrap();
+        let diff = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-4, "{diff}");
+    }
+
+    #[test]
     fn shift_x_moves_content_and_zero_fills() {
         let dev = Device::Cpu;
         let x = Tensor::new(&[[[[1f32, 2., 3., 4.]]]], &dev).unwrap();
@@ -784,5 +852,129 @@ mod tests {
         let s: f32 = s.flatten_all().unwrap().to_vec1::<f32>().unwrap()[0];
         assert!((d + 1.0).abs() < 1e-5);
         assert!(s < 1e-2);
+    }
+
+    /// Central finite differences of a scalar function of one f64 tensor at a few entries,
+    /// against the autograd gradient.
+    fn fd_check(x: &Tensor, f: impl Fn(&Tensor) -> Tensor, entries: &[usize]) {
+        let var = Var::from_tensor(x).unwrap();
+        let g = f(var.as_tensor()).backward().unwrap();
+        let grad: Vec<f64> = g
+            .get(&var)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let base: Vec<f64> = x.flatten_all().unwrap().to_vec1().unwrap();
+        for &i in entries {
+            let e = 1e-6;
+            let at = |delta: f64| {
+                let mut v = base.clone();
+                v[i] += delta;
+                let t = Tensor::from_vec(v, x.shape(), x.device()).unwrap();
+                f(&t).to_scalar::<f64>().unwrap()
+            };
+            let fd = (at(e) - at(-e)) / (2.0 * e);
+            assert!(
+                (fd - grad[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "entry {i}: fd {fd} vs autograd {}",
+                grad[i]
+            );
+        }
+    }
+
+    #[test]
+    fn feature_warp_gradients_match_finite_differences() {
+        let dev = Device::Cpu;
+        let f = Tensor::randn(0f64, 1., (1, 3, 2, 9), &dev).unwrap();
+        // fractional hypotheses away from integers, some reaching outside the image
+        let d = (Tensor::rand(-3f64, 10., (1, 4, 2, 9), &dev)
+            .unwrap()
+            .floor()
+            .unwrap()
+            + 0.37)
+            .unwrap();
+        let target = Tensor::randn(0f64, 1., (1, 3, 4, 2, 9), &dev).unwrap();
+        let loss = |out: Tensor| out.mul(&target).unwrap().sum_all().unwrap();
+        fd_check(
+            &d,
+            |t| loss(warp_features(&f, t).unwrap()),
+            &[0, 5, 17, 40, 71],
+        );
+        fd_check(&f, |t| loss(warp_features(t, &d).unwrap()), &[0, 8, 20, 53]);
+    }
+
+    #[test]
+    fn warp_features_matches_the_image_warp_per_hypothesis() {
+        let dev = Device::Cpu;
+        let f = Tensor::randn(0f32, 1., (2, 3, 4, 11), &dev).unwrap();
+        let d = Tensor::rand(-2f32, 6., (2, 1, 4, 11), &dev).unwrap();
+        let a = warp_features(&f, &d).unwrap().squeeze(2).unwrap();
+        let (b, inside) = warp_x(&f, &d).unwrap();
+        // warp_x clamps at the border, warp_features zero-pads: compare inside the image
+        let diff = ((a - b).unwrap().broadcast_mul(&inside).unwrap())
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-6, "{diff}");
+    }
+
+    #[test]
+    fn bilinear_upsampling_gradient_matches_finite_differences() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f64, 1., (1, 2, 3, 5), &dev).unwrap();
+        let target = Tensor::randn(0f64, 1., (1, 2, 12, 20), &dev).unwrap();
+        fd_check(
+            &x,
+            |t| {
+                upsample_bilinear(t, 4)
+                    .unwrap()
+                    .mul(&target)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+            },
+            &[0, 4, 7, 14, 29],
+        );
+    }
+
+    #[test]
+    fn hypotheses_are_ordered_inside_the_range_and_differentiable_in_s_and_eps() {
+        let dev = Device::Cpu;
+        let d = Tensor::new(&[[[[0.5f64, -3.9], [3.0, 1.0]]]], &dev).unwrap();
+        let sigma = Tensor::new(&[[[[2.0f64, 0.1], [1.5, 3.0]]]], &dev).unwrap();
+        let n = 6;
+        let lim = 8.0f32;
+        let zero = Tensor::new(&[0f64], &dev).unwrap();
+        let h = refine_hypotheses(&d, &sigma, &zero, &zero, n, lim).unwrap();
+        assert_eq!(h.dims(), &[1, n, 4, 4]);
+        let v: Vec<f64> = h.flatten_all().unwrap().to_vec1().unwrap();
+        for p in 0..16 {
+            let col: Vec<f64> = (0..n).map(|k| v[k * 16 + p]).collect();
+            assert!(col.windows(2).all(|w| w[1] >= w[0] + 1.0 - 1e-6), "{col:?}");
+            assert!(col.iter().all(|x| x.abs() <= lim as f64 + 1e-9), "{col:?}");
+        }
+        // s and eps reach the hypotheses wherever the range is wider than n - 1 px
+        let target = Tensor::randn(0f64, 1., (1, n, 4, 4), &dev).unwrap();
+        let s0 = Tensor::new(&[0.2f64], &dev).unwrap();
+        let e0 = Tensor::new(&[0.1f64], &dev).unwrap();
+        let f = |s: &Tensor, e: &Tensor| {
+            refine_hypotheses(&d, &sigma, s, e, n, lim)
+                .unwrap()
+                .mul(&target)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+        };
+        fd_check(&s0, |t| f(t, &e0), &[0]);
+        fd_check(&e0, |t| f(&s0, t), &[0]);
+        let sv = Var::from_tensor(&s0).unwrap();
+        let g = f(sv.as_tensor(), &e0).backward().unwrap();
+        let gs = g.get(&sv).unwrap().to_vec1::<f64>().unwrap()[0];
+        assert!(gs.abs() > 1e-3, "{gs}");
     }
 }

@@ -314,8 +314,7 @@ pub fn validate(
         let (x0, y0) = ((s.left.width - w) / 2, (s.left.height - h) / 2);
         let l = plane_tensor(&s.left.crop(x0, y0, w, h), &dev)?;
         let r = plane_tensor(&s.right.crop(x0, y0, w, h), &dev)?;
-        let out = model.forward(&l, &r)?;
-        let parts = loss::unsupervised(&l, &r, &out.disp, &tc.loss, dmax)?;
+        let (out, parts) = forward_loss(model, &l, &r, &tc.loss)?;
         loss_sum += parts.total.to_scalar::<f32>()?;
         if let Some(gt) = &s.disp {
             let gt = gt.crop(x0, y0, w, h);
@@ -329,6 +328,40 @@ pub fn validate(
         loss: loss_sum / val.len().max(1) as f32,
         stats,
     })
+}
+
+/// The model's output on a batch and its unsupervised loss (all stages, SPEC §4). With
+/// `lc.occlusion` the network also runs on (flip(right), flip(left)) in the same batch, and the
+/// flipped-back right disparities mask each stage's photometric terms; that half of the batch
+/// gets no loss of its own. Without occlusion and with one stage this is exactly the original
+/// single-output loss.
+pub fn forward_loss(
+    model: &CoreModel,
+    l: &Tensor,
+    r: &Tensor,
+    lc: &crate::config::LossConfig,
+) -> Result<(crate::model::CoreOutput, loss::LossParts)> {
+    let dmax = model.config().dmax;
+    if !lc.occlusion {
+        let out = model.forward(l, r)?;
+        let parts = if out.stages.len() == 1 {
+            loss::unsupervised(l, r, &out.disp, lc, dmax)?
+        } else {
+            loss::cascade(l, r, &out.stages, None, lc, dmax)?
+        };
+        return Ok((out, parts));
+    }
+    // The right view's pass only feeds the (gradient-free) mask: a separate forward keeps the
+    // backward pass at the cost of the left view alone.
+    let back = model.forward(&crate::ops::flip_x(r)?, &crate::ops::flip_x(l)?)?;
+    let right: Vec<Tensor> = back
+        .stages
+        .iter()
+        .map(|st| crate::ops::flip_x(&st.disp.detach()))
+        .collect::<candle_core::Result<_>>()?;
+    let out = model.forward(l, r)?;
+    let parts = loss::cascade(l, r, &out.stages, Some(&right), lc, dmax)?;
+    Ok((out, parts))
 }
 
 /// Options of [`train`] that are not part of the reproducible configuration.
@@ -488,8 +521,7 @@ pub fn train(rc: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     for step in start..tc.steps {
         let ts = Instant::now();
         let (l, r) = make_batch(&data, tc, step, &dev)?;
-        let out = model.forward(&l, &r)?;
-        let parts = loss::unsupervised(&l, &r, &out.disp, &tc.loss, rc.model.dmax)?;
+        let (_, parts) = forward_loss(&model, &l, &r, &tc.loss)?;
         let grads = parts.total.backward()?;
         let lr = tc.lr_at(step);
         adam.step(&grads, lr)?;
@@ -501,7 +533,7 @@ pub fn train(rc: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         }
         let line = serde_json::json!({
             "kind": "train", "step": step + 1, "loss": loss_v, "appearance": parts.appearance,
-            "smoothness": parts.smoothness, "lr": lr, "step_secs": ts.elapsed().as_secs_f64(),
+            "smoothness": parts.smoothness, "census": parts.census, "lr": lr, "step_secs": ts.elapsed().as_secs_f64(),
         });
         writeln!(log, "{line}").map_err(|e| Error::io(opts.out.join(files::LOG), e))?;
         bar.set_message(format!("loss {loss_v:.4}"));

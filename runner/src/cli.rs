@@ -58,9 +58,11 @@ pub enum Command {
 
 /// Arguments of `cbem-run infer`.
 ///
-/// Scenes of any size run tile by tile with memory bounded by the tile size and the scene width;
-/// TIFF inputs (striped or tiled, any compression the `tiff` crate reads) are streamed, PNG inputs
-/// are decoded whole, so large scenes belong in TIFF. NaN or infinite input pixels are an error
+/// Scenes of any size run tile by tile with memory bounded by the tile size: each tile reads only
+/// its window of a TIFF input (tiled or striped, any compression the `tiff` crate reads; a striped
+/// TIFF still decodes one full-width strip at a time), and the outputs are tiled TIFFs written
+/// tile by tile. `--right-out`/`--lr-mask` also hold one band of tile rows at full width. PNG
+/// inputs are decoded whole, so large scenes belong in TIFF. NaN or infinite input pixels are an error
 /// (with their count and first location), never silently masked.
 #[derive(Debug, Args)]
 pub struct InferArgs {
@@ -74,8 +76,8 @@ pub struct InferArgs {
     /// view separately).
     #[arg(long, value_name = "FILE")]
     pub right: PathBuf,
-    /// Output disparity: float32 TIFF, -999 where invalid (GDAL_NODATA), the left view's GeoTIFF
-    /// tags.
+    /// Output disparity: tiled, deflated float32 TIFF (tiles of --tile px, rounded up to a
+    /// multiple of 16), -999 where invalid (GDAL_NODATA), the left view's GeoTIFF tags.
     #[arg(long, value_name = "DISP.tif")]
     pub out: PathBuf,
     /// Error score: float32 TIFF of the model's sigma (predicted uncertainty in px; higher means

@@ -4,8 +4,8 @@
 
 use crate::error::{Error, Result};
 use crate::model::Engine;
-use crate::stream::{SampleType, Source, StripWriter};
 use crate::ortlib;
+use crate::stream::{SampleType, Source, StripWriter, TileWriter};
 use cbem::data::raster::Plane;
 use clap::{Args, Subcommand};
 use serde_json::json;
@@ -14,9 +14,10 @@ use std::path::{Path, PathBuf};
 /// Developer subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Dev {
-    /// Mirror-tile a pair into a large 8-bit grey striped TIFF pair, streaming.
+    /// Mirror-tile a pair into a large 8-bit grey TIFF pair (tiled, or striped), streaming.
     Mosaic(MosaicArgs),
-    /// Max and mean absolute difference of two disparity TIFFs, streaming.
+    /// Max and mean absolute difference of two disparity TIFFs, and how many pixels differ in
+    /// any bit (-999 included), streaming.
     Diff(DiffArgs),
     /// Distance over which a one-pixel change of the left view changes the model's output.
     Receptive(ReceptiveArgs),
@@ -37,6 +38,12 @@ pub struct MosaicArgs {
     /// Output prefix: writes PREFIX_LEFT_RGB.tif and PREFIX_RIGHT_RGB.tif.
     #[arg(long)]
     pub out: PathBuf,
+    /// TIFF tile side of the outputs (a multiple of 16), as satellite products are usually tiled.
+    #[arg(long, default_value_t = 256)]
+    pub tile: usize,
+    /// Write striped TIFFs instead of tiled ones.
+    #[arg(long)]
+    pub striped: bool,
 }
 
 /// Arguments of `dev diff`.
@@ -95,19 +102,43 @@ fn mosaic(a: &MosaicArgs) -> Result<serde_json::Value> {
         let p = s.rows(0, s.height)?;
         let name = format!(
             "{}_{tag}_RGB.tif",
-            a.out.file_name().map(|n| n.to_string_lossy()).unwrap_or_default()
+            a.out
+                .file_name()
+                .map(|n| n.to_string_lossy())
+                .unwrap_or_default()
         );
         let path = a.out.with_file_name(name);
-        let mut w = StripWriter::create(&path, a.size, a.size, SampleType::U8, None, None)?;
-        let mut row = vec![0u8; a.size];
-        for y in 0..a.size {
-            let sy = mirror(y, p.height);
-            for (x, v) in row.iter_mut().enumerate() {
-                *v = (p.data[sy * p.width + mirror(x, p.width)].clamp(0.0, 1.0) * 255.0).round() as u8;
+        let px = |x: usize, y: usize| -> u8 {
+            let (sx, sy) = (mirror(x, p.width), mirror(y, p.height));
+            (p.data[sy * p.width + sx].clamp(0.0, 1.0) * 255.0).round() as u8
+        };
+        if a.striped {
+            let mut w = StripWriter::create(&path, a.size, a.size, SampleType::U8, None, None)?;
+            let mut row = vec![0u8; a.size];
+            for y in 0..a.size {
+                for (x, v) in row.iter_mut().enumerate() {
+                    *v = px(x, y);
+                }
+                w.push_u8(&row)?;
             }
-            w.push_u8(&row)?;
+            w.finish()?;
+        } else {
+            let t = a.tile;
+            let mut w =
+                TileWriter::create(&path, a.size, a.size, (t, t), SampleType::U8, None, None)?;
+            let mut piece = Vec::with_capacity(t * t);
+            for y0 in (0..a.size).step_by(t) {
+                for x0 in (0..a.size).step_by(t) {
+                    let (tw, th) = (t.min(a.size - x0), t.min(a.size - y0));
+                    piece.clear();
+                    for y in y0..y0 + th {
+                        piece.extend((x0..x0 + tw).map(|x| px(x, y)));
+                    }
+                    w.put_u8(x0, y0, tw, th, &piece)?;
+                }
+            }
+            w.finish()?;
         }
-        w.finish()?;
         outs.push(path);
     }
     Ok(json!({ "left": outs[0], "right": outs[1], "size": a.size }))
@@ -121,6 +152,7 @@ fn diff(a: &DiffArgs) -> Result<serde_json::Value> {
     }
     let (w, h, b) = (x.width, x.height, a.border);
     let (mut max, mut sum, mut n, mut over1) = (0.0f64, 0.0f64, 0u64, 0u64);
+    let mut bitwise = 0u64;
     let mut yy = b;
     while yy + b < h {
         let y1 = (yy + 256).min(h - b);
@@ -128,6 +160,7 @@ fn diff(a: &DiffArgs) -> Result<serde_json::Value> {
         for r in 0..y1 - yy {
             for c in b..w - b {
                 let (u, v) = (p.data[r * w + c], q.data[r * w + c]);
+                bitwise += u64::from(u.to_bits() != v.to_bits());
                 if u == -999.0 || v == -999.0 {
                     continue;
                 }
@@ -142,13 +175,18 @@ fn diff(a: &DiffArgs) -> Result<serde_json::Value> {
     }
     Ok(json!({
         "pixels": n,
+        "bitwise_differences": bitwise,
         "max_abs_diff": max,
         "mean_abs_diff": if n > 0 { sum / n as f64 } else { f64::NAN },
         "fraction_over_1px": if n > 0 { over1 as f64 / n as f64 } else { f64::NAN },
     }))
 }
 
-fn receptive(a: &ReceptiveArgs, ort_lib: Option<&Path>, threads: usize) -> Result<serde_json::Value> {
+fn receptive(
+    a: &ReceptiveArgs,
+    ort_lib: Option<&Path>,
+    threads: usize,
+) -> Result<serde_json::Value> {
     let lib = ortlib::locate(ort_lib)?;
     let env = ortlib::init(&lib)?;
     let mut engine = Engine::load(&env, &a.model, threads)?;

@@ -14,6 +14,7 @@ pub mod ortlib;
 pub mod preview;
 pub mod scene;
 pub mod stream;
+pub mod tiffout;
 pub mod tiling;
 
 pub use error::{Error, Result};

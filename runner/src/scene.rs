@@ -1,14 +1,22 @@
 //! `cbem-run infer`: tiled, streaming inference over a scene of any size.
 //!
-//! Memory is bounded by the tile size and the scene width: both views are read one band of tile
-//! rows at a time (plus the context margin), each tile of the band goes through the graph, and the
-//! outputs are written strip by strip while the next band is read. Nothing scene-sized is held
-//! except the preview, which is subsampled to at most [`PREVIEW_MAX`] pixels on its long side.
+//! Memory is bounded by the tile size, not by the scene: every tile reads only its own window of
+//! both views (its interior plus the context margin, widened by the disparity search; see
+//! [`crate::tiling`]), decoding just the input chunks under that window, and its outputs go
+//! straight into tiled TIFFs whose tiles are the processing tiles, written as each tile finishes.
+//! The preview is subsampled to at most [`PREVIEW_MAX`] pixels on its long side, so its buffer
+//! is bounded too.
+//!
+//! Two things still grow with the scene width, and only when asked for: with `--right-out` or
+//! `--lr-mask`, the left and right disparity of the current band of tile rows are held at full
+//! width (two f32 buffers of tile x width), because the consistency check follows each pixel's
+//! match anywhere along its row; and a striped input TIFF is decoded one full-width strip at a
+//! time (see [`Source`]). Tiled inputs and the default outputs have no width dependence.
 
 use crate::error::{Error, Result};
 use crate::model::Engine;
-use crate::stream::{SampleType, Source, StripWriter};
-use crate::tiling::{run_band, Plan};
+use crate::stream::{tiff_tile, SampleType, Source, TileWriter};
+use crate::tiling::{run_band, Flipped, Plan, TileOut};
 use crate::{ortlib, preview};
 use cbem::data::raster::Plane;
 use serde::Serialize;
@@ -289,10 +297,10 @@ pub fn lr_check(left: &[f32], right_same_sign: &[f32], width: usize) -> Vec<u8> 
 
 /// Every output of one run; dropped before `finish`, all temporary files are removed.
 struct Outputs {
-    disp: StripWriter,
-    score: Option<StripWriter>,
-    right: Option<StripWriter>,
-    mask: Option<StripWriter>,
+    disp: TileWriter,
+    score: Option<TileWriter>,
+    right: Option<TileWriter>,
+    mask: Option<TileWriter>,
 }
 
 /// `cbem-run infer`.
@@ -311,7 +319,9 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     for (i, (p, what)) in names.iter().enumerate() {
         check_output_parent(p, what)?;
         if let Some((_, other)) = names[..i].iter().find(|(q, _)| q == p) {
-            return Err(Error::Usage(format!("{what} and {other} name the same file")));
+            return Err(Error::Usage(format!(
+                "{what} and {other} name the same file"
+            )));
         }
         if *p == job.left.as_path() || *p == job.right.as_path() {
             return Err(Error::Usage(format!("{what} would overwrite an input")));
@@ -323,7 +333,11 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     let mut right = Source::open(&job.right)?;
     if (left.width, left.height) != (right.width, right.height) {
         return Err(cbem::Error::SizeMismatch {
-            what: format!("left {} and right {}", job.left.display(), job.right.display()),
+            what: format!(
+                "left {} and right {}",
+                job.left.display(),
+                job.right.display()
+            ),
             a_w: left.width,
             a_h: left.height,
             b_w: right.width,
@@ -332,9 +346,8 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
         .into());
     }
     let (w, h) = (left.width, left.height);
-    let scan_rows = if job.tile == 0 { 256 } else { job.tile };
-    left.scan(scan_rows)?;
-    right.scan(scan_rows)?;
+    left.scan()?;
+    right.scan()?;
     let read_ms = ms(t);
 
     let t = Instant::now();
@@ -365,7 +378,10 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     let runs = plan.tiles() * if two_way { 2 } else { 1 };
 
     let geo = left.geo.clone();
-    let f32_out = |p: &Path| StripWriter::create(p, w, h, SampleType::F32, Some(NODATA), geo.as_ref());
+    // One TIFF tile per processing tile (rounded up to the multiple of 16 TIFF requires).
+    let tiles = (tiff_tile(plan.tile, w), tiff_tile(plan.tile, h));
+    let f32_out =
+        |p: &Path| TileWriter::create(p, w, h, tiles, SampleType::F32, Some(NODATA), geo.as_ref());
     let mut outs = Outputs {
         disp: f32_out(&job.out)?,
         score: job.score.as_deref().map(f32_out).transpose()?,
@@ -373,7 +389,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
         mask: job
             .lr_mask
             .as_deref()
-            .map(|p| StripWriter::create(p, w, h, SampleType::U8, None, geo.as_ref()))
+            .map(|p| TileWriter::create(p, w, h, tiles, SampleType::U8, None, geo.as_ref()))
             .transpose()?,
     };
 
@@ -394,54 +410,111 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     );
 
     let factor = w.max(h).div_ceil(PREVIEW_MAX).max(1);
-    let mut thumb: Vec<f32> = Vec::new();
-    let thumb_w = w.div_ceil(factor);
+    let (thumb_w, thumb_h) = (w.div_ceil(factor), h.div_ceil(factor));
+    debug_assert!(thumb_w.max(thumb_h) <= PREVIEW_MAX);
+    // Allocated only when asked for, and at most PREVIEW_MAX squared whatever the scene.
+    let mut thumb: Vec<f32> = if job.preview.is_some() {
+        vec![INVALID; thumb_w * thumb_h]
+    } else {
+        Vec::new()
+    };
     let (mut invalid, mut consistent) = (0usize, 0usize);
     let mut minmax: Option<(f32, f32)> = None;
     let t = Instant::now();
     let dir = job.model.clone();
     let mut model = |l: &Plane, r: &Plane| engine.run(l, r);
+    // Full-width disparity of the current band, left and right reference, for the LR check.
+    let (mut band_l, mut band_r): (Vec<f32>, Vec<f32>) = (Vec::new(), Vec::new());
     for (y0, y1) in plan.rows() {
-        let (ya, yb) = plan.context_rows(y0, y1);
-        let lb = left.rows(ya, yb)?;
-        let rb = right.rows(ya, yb)?;
-        let (mut disp, sigma) = run_band(&plan, &lb, &rb, ya, (y0, y1), shift, &mut model, || bar.inc(1))?;
-        invalid += sanitize(&mut disp.data);
-        for &v in &disp.data {
-            if v != INVALID {
-                minmax = Some(minmax.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))));
-            }
+        let rows = y1 - y0;
+        if two_way {
+            band_l = vec![INVALID; w * rows];
+            band_r = vec![INVALID; w * rows];
         }
+        run_band(
+            &plan,
+            &mut left,
+            &mut right,
+            (y0, y1),
+            shift,
+            &mut model,
+            |mut t: TileOut| {
+                bar.inc(1);
+                let (x0, x1) = t.cols;
+                let tw = x1 - x0;
+                invalid += sanitize(&mut t.disp.data);
+                for &v in &t.disp.data {
+                    if v != INVALID {
+                        minmax = Some(minmax.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))));
+                    }
+                }
+                outs.disp.put_f32(x0, y0, tw, rows, &t.disp.data)?;
+                if let Some(o) = outs.score.as_mut() {
+                    o.put_f32(x0, y0, tw, rows, &t.sigma.data)?;
+                }
+                if !thumb.is_empty() {
+                    for y in (y0..y1).filter(|y| y % factor == 0) {
+                        let row = &t.disp.data[(y - y0) * tw..(y - y0 + 1) * tw];
+                        let at = (y / factor) * thumb_w;
+                        for x in (x0.next_multiple_of(factor)..x1).step_by(factor) {
+                            thumb[at + x / factor] = row[x - x0];
+                        }
+                    }
+                }
+                if two_way {
+                    for (k, row) in t.disp.data.chunks_exact(tw).enumerate() {
+                        band_l[k * w + x0..k * w + x1].copy_from_slice(row);
+                    }
+                }
+                Ok(())
+            },
+        )?;
         if two_way {
             // The right view as reference is the mirrored problem: flip both views, swap them,
             // and the model's answer, flipped back, is the right view's disparity with the left
             // view's sign (x_l = x_r + d); the same shift applies because matched pixels have the
             // same disparity from either side.
-            let (mut dr, _) = run_band(&plan, &rb.flip_x(), &lb.flip_x(), ya, (y0, y1), shift, &mut model, || bar.inc(1))?;
-            sanitize(&mut dr.data);
-            let dr = dr.flip_x();
+            run_band(
+                &plan,
+                &mut Flipped(&mut right),
+                &mut Flipped(&mut left),
+                (y0, y1),
+                shift,
+                &mut model,
+                |mut t: TileOut| {
+                    bar.inc(1);
+                    sanitize(&mut t.disp.data);
+                    let (x0, x1) = t.cols;
+                    let tw = x1 - x0;
+                    // Flipped columns [x0, x1) are the original columns [w - x1, w - x0).
+                    let a = w - x1;
+                    for (k, row) in t.disp.data.chunks_exact(tw).enumerate() {
+                        let dst = &mut band_r[k * w + a..k * w + a + tw];
+                        for (d, v) in dst.iter_mut().zip(row.iter().rev()) {
+                            *d = *v;
+                        }
+                    }
+                    Ok(())
+                },
+            )?;
             if let Some(m) = outs.mask.as_mut() {
-                let mask = lr_check(&disp.data, &dr.data, w);
+                let mask = lr_check(&band_l, &band_r, w);
                 consistent += mask.iter().filter(|&&v| v == 1).count();
-                m.push_u8(&mask)?;
+                m.put_u8(0, y0, w, rows, &mask)?;
             }
             if let Some(o) = outs.right.as_mut() {
                 // Written in SPEC §2's convention for the right view (its pixel x matches the
                 // left pixel x - d), hence the opposite sign of the left disparity.
-                let neg: Vec<f32> = dr.data.iter().map(|&v| if v == INVALID { v } else { -v }).collect();
-                o.push_f32(&neg)?;
+                for v in band_r.iter_mut() {
+                    if *v != INVALID {
+                        *v = -*v;
+                    }
+                }
+                o.put_f32(0, y0, w, rows, &band_r)?;
             }
         }
-        outs.disp.push_f32(&disp.data)?;
-        if let Some(o) = outs.score.as_mut() {
-            o.push_f32(&sigma.data)?;
-        }
-        for y in (y0..y1).filter(|y| y % factor == 0) {
-            let row = &disp.data[(y - y0) * w..(y - y0 + 1) * w];
-            thumb.extend(row.iter().step_by(factor));
-        }
     }
-    drop(model);
+
     let infer_ms = ms(t);
     bar.finish_and_clear();
 
@@ -458,7 +531,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     if let Some(p) = &job.preview {
         let plane = Plane {
             width: thumb_w,
-            height: thumb.len() / thumb_w,
+            height: thumb_h,
             data: thumb,
         };
         preview::write(p, &plane, range.0, range.1)?;
@@ -483,7 +556,10 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
         margin: plan.margin,
         tiles: runs,
         invalid_pixels: invalid,
-        lr_consistent: job.lr_mask.as_ref().map(|_| consistent as f64 / (w * h) as f64),
+        lr_consistent: job
+            .lr_mask
+            .as_ref()
+            .map(|_| consistent as f64 / (w * h) as f64),
         disparity_min_max: minmax,
         timings: InferTimings {
             read_ms,
@@ -491,7 +567,11 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
             infer_ms,
             write_ms,
         },
-        mpx_per_s: if infer_ms > 0.0 { mpx / (infer_ms / 1e3) } else { 0.0 },
+        mpx_per_s: if infer_ms > 0.0 {
+            mpx / (infer_ms / 1e3)
+        } else {
+            0.0
+        },
         s_per_mpx: infer_ms / 1e3 / mpx,
         peak_rss_mib: peak_rss_mib(),
     })
@@ -505,12 +585,22 @@ mod tests {
     fn range_resolution_shifts_by_the_centre_difference() {
         let m = (-32.0, 32.0);
         assert_eq!(resolve_range(m, (None, None)).unwrap(), ((-32.0, 32.0), 0));
-        assert_eq!(resolve_range(m, (Some(0.0), Some(48.0))).unwrap(), ((0.0, 48.0), 24));
+        assert_eq!(
+            resolve_range(m, (Some(0.0), Some(48.0))).unwrap(),
+            ((0.0, 48.0), 24)
+        );
         assert_eq!(resolve_range(m, (Some(-80.0), Some(-20.0))).unwrap().1, -50);
-        assert_eq!(resolve_range(m, (Some(10.0), None)).unwrap(), ((10.0, 74.0), 42));
-        let e = resolve_range(m, (Some(-40.0), Some(40.0))).unwrap_err().to_string();
+        assert_eq!(
+            resolve_range(m, (Some(10.0), None)).unwrap(),
+            ((10.0, 74.0), 42)
+        );
+        let e = resolve_range(m, (Some(-40.0), Some(40.0)))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("at most 64 px"), "{e}");
-        let e = resolve_range(m, (Some(5.0), Some(5.0))).unwrap_err().to_string();
+        let e = resolve_range(m, (Some(5.0), Some(5.0)))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("empty"), "{e}");
         // 64 px wide with a half-pixel centre cannot be covered after rounding.
         assert!(resolve_range(m, (Some(0.5), Some(64.5))).is_err());

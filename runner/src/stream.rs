@@ -1,17 +1,21 @@
-//! Streaming raster I/O: a row-band reader for TIFF inputs and a strip-by-strip TIFF writer, so
-//! that peak memory depends on the band height and the scene width, never on the scene height.
+//! Streaming raster input: a view that yields column-and-row windows of a TIFF, decoding only
+//! the chunks (tiles or strips) a window touches, so that peak memory depends on the window and
+//! the chunk size, never on the scene's width or height.
 //!
 //! `cbem::data::raster` decodes whole images, which is right for training tiles but not for
-//! satellite scenes tens of thousands of pixels on a side; these are the runner's own streaming
-//! counterparts with the same conventions (intensity normalisation, GeoTIFF tags, -999 no-data).
+//! satellite scenes tens of thousands of pixels on a side; this is the runner's own streaming
+//! counterpart with the same conventions (intensity normalisation, GeoTIFF tags). The writers
+//! live in [`crate::tiffout`] and are re-exported here.
 
 use crate::error::{Error, Result};
 use cbem::data::raster::{GeoTags, Plane};
 use std::fs::File;
-use std::io::{BufReader, BufWriter, Seek, SeekFrom, Write};
+use std::io::{BufReader, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use tiff::decoder::{ChunkType, Decoder, DecodingResult, Limits};
 use tiff::tags::Tag;
+
+pub use crate::tiffout::{tiff_tile, SampleType, StripWriter, TileWriter};
 
 fn decode_err(path: &Path, msg: impl Into<String>) -> Error {
     cbem::Error::Decode {
@@ -32,7 +36,9 @@ fn unsupported(path: &Path, msg: impl Into<String>) -> Error {
 fn tiff_err(path: &Path, e: tiff::TiffError) -> Error {
     match e {
         tiff::TiffError::UnsupportedError(u) => unsupported(path, u.to_string()),
-        tiff::TiffError::LimitsExceeded => unsupported(path, "a TIFF chunk exceeds the decoding limit"),
+        tiff::TiffError::LimitsExceeded => {
+            unsupported(path, "a TIFF chunk exceeds the decoding limit")
+        }
         other => decode_err(path, other.to_string()),
     }
 }
@@ -53,12 +59,17 @@ pub struct ScanStats {
     pub std: f64,
 }
 
-/// A view that yields intensity rows on demand.
+/// A view that yields intensity windows on demand.
 ///
-/// TIFF is decoded chunk by chunk (strips or tiles, any compression the `tiff` crate reads) and only
-/// the rows of the current band plus one chunk row are held. PNG has no random access worth the
-/// name (rows are filtered against each other and deflated as one stream), so a PNG is decoded
-/// whole at open: large scenes belong in TIFF, and the CLI documents that.
+/// TIFF is decoded chunk by chunk (strips or tiles, any compression the `tiff` crate reads).
+/// A window decodes the chunks it overlaps and keeps them, converted to intensity, only while
+/// the following windows still overlap them (see [`Source::window`]): with a tiled TIFF that is
+/// the tiles under one window, whatever the scene's size. A strip spans the full width, so for a
+/// striped TIFF only the window's columns plus [`STRIP_LOOKAHEAD`] on either side are kept from
+/// each decoded strip; the one strip being decoded is the only width-sized buffer (a few rows for
+/// the usual strip sizes). PNG has no random access worth the name (rows are filtered against
+/// each other and deflated as one stream), so a PNG is decoded whole at open: large scenes
+/// belong in TIFF, and the CLI documents that.
 pub struct Source {
     path: PathBuf,
     /// Columns.
@@ -74,22 +85,45 @@ pub struct Source {
     kind: Kind,
 }
 
+/// Columns kept on either side of a window from a decoded strip, so that the next windows of a
+/// left-to-right (or right-to-left) sweep find their columns without decoding the strip again.
+pub const STRIP_LOOKAHEAD: usize = 1024;
+
 enum Kind {
     Memory(Plane),
-    Tiff(Box<TiffRows>),
+    Tiff(Box<TiffChunks>),
 }
 
-struct TiffRows {
+struct TiffChunks {
     dec: Decoder<BufReader<File>>,
     chunk_w: usize,
     chunk_h: usize,
     across: usize,
     planar: bool,
     chunks_per_plane: usize,
-    /// Intensity rows [buf_y0, buf_y1), always ending on a chunk-row boundary or the last row.
-    buf: Vec<f32>,
-    buf_y0: usize,
-    buf_y1: usize,
+    /// Decoded chunk parts that overlap the last window.
+    cache: Vec<Cached>,
+}
+
+/// Intensity of columns [x0, x1) and rows [y0, y1) of chunk (cx, cy), in image coordinates.
+struct Cached {
+    cx: usize,
+    cy: usize,
+    x0: usize,
+    x1: usize,
+    y0: usize,
+    y1: usize,
+    data: Vec<f32>,
+}
+
+/// The view's fixed facts that decoding needs, passed to avoid borrowing the whole `Source`.
+#[derive(Clone, Copy)]
+struct Facts<'a> {
+    path: &'a Path,
+    w: usize,
+    h: usize,
+    bands: usize,
+    bits: u8,
 }
 
 impl Source {
@@ -233,16 +267,14 @@ impl Source {
             bands,
             bit_depth,
             geo,
-            kind: Kind::Tiff(Box::new(TiffRows {
+            kind: Kind::Tiff(Box::new(TiffChunks {
                 dec,
                 chunk_w,
                 chunk_h,
                 across,
                 planar,
                 chunks_per_plane,
-                buf: Vec::new(),
-                buf_y0: 0,
-                buf_y1: 0,
+                cache: Vec::new(),
             })),
         })
     }
@@ -252,50 +284,71 @@ impl Source {
         &self.path
     }
 
-    /// Intensity rows [y0, y1) as a plane `width` wide (same normalisation as
-    /// `Raster::intensity`). Requests are expected in increasing order, as the tiler makes them;
-    /// going back restarts decoding from the top, which is correct but slow.
-    pub fn rows(&mut self, y0: usize, y1: usize) -> Result<Plane> {
-        let (w, h) = (self.width, self.height);
-        let y1 = y1.min(h);
-        if y0 >= y1 {
-            return Err(Error::Usage(format!("empty row range {y0}..{y1}")));
+    /// Intensity of columns [x0, x1) and rows [y0, y1) (clipped to the image) as a plane, with the
+    /// same normalisation as `Raster::intensity`.
+    ///
+    /// Only the chunks that overlap the window are decoded. Decoded chunks that the window does
+    /// not overlap are dropped first, so the cache never holds more than one window's chunks:
+    /// consecutive windows of a sweep along a band of rows (either direction) share their
+    /// overlap without decoding it twice, and memory does not grow with the scene.
+    pub fn window(&mut self, x0: usize, x1: usize, y0: usize, y1: usize) -> Result<Plane> {
+        let (x1, y1) = (x1.min(self.width), y1.min(self.height));
+        if x0 >= x1 || y0 >= y1 {
+            return Err(Error::Usage(format!(
+                "empty window {x0}..{x1} x {y0}..{y1}"
+            )));
         }
+        let w = self.width;
+        let facts = Facts {
+            path: &self.path,
+            w,
+            h: self.height,
+            bands: self.bands,
+            bits: self.bit_depth,
+        };
         match &mut self.kind {
-            Kind::Memory(p) => Ok(Plane {
-                width: w,
-                height: y1 - y0,
-                data: p.data[y0 * w..y1 * w].to_vec(),
-            }),
-            Kind::Tiff(t) => {
-                let (bands, bits) = (self.bands, self.bit_depth);
-                t.ensure(&self.path, w, h, bands, bits, y0, y1)?;
-                let off = (y0 - t.buf_y0) * w;
+            Kind::Memory(p) => {
+                let mut data = Vec::with_capacity((x1 - x0) * (y1 - y0));
+                for y in y0..y1 {
+                    data.extend_from_slice(&p.data[y * w + x0..y * w + x1]);
+                }
                 Ok(Plane {
-                    width: w,
+                    width: x1 - x0,
                     height: y1 - y0,
-                    data: t.buf[off..off + (y1 - y0) * w].to_vec(),
+                    data,
                 })
             }
+            Kind::Tiff(t) => t.window(facts, x0, x1, y0, y1),
         }
     }
 
-    /// One streaming pass over the whole view: fails with `NonFinite` (count and first location)
-    /// if any pixel is NaN or infinite, otherwise returns the scene's intensity statistics.
+    /// Intensity rows [y0, y1) at full width: [`Source::window`] over every column.
+    pub fn rows(&mut self, y0: usize, y1: usize) -> Result<Plane> {
+        let w = self.width;
+        self.window(0, w, y0, y1)
+    }
+
+    /// Intensity samples held in decoded chunk parts (for tests and memory checks).
+    pub fn cached_samples(&self) -> usize {
+        match &self.kind {
+            Kind::Memory(_) => 0,
+            Kind::Tiff(t) => t.cache.iter().map(|c| c.data.len()).sum(),
+        }
+    }
+
+    /// One streaming pass over the whole view, chunk by chunk (memory: one chunk): fails with
+    /// `NonFinite` (count and first location in row-major order) if any pixel is NaN or
+    /// infinite, otherwise returns the scene's intensity statistics.
     ///
     /// Non-finite pixels are rejected rather than masked: the network mixes every pixel of its
     /// receptive field, so one NaN would poison a whole neighbourhood, and any fill value would be
     /// a guess the user did not make. The pass also decodes every chunk, so a corrupt body fails
     /// here, before any output file is created.
-    pub fn scan(&mut self, band_rows: usize) -> Result<ScanStats> {
+    pub fn scan(&mut self) -> Result<ScanStats> {
         let (mut sum, mut sq, mut n) = (0.0f64, 0.0f64, 0u64);
-        let (mut bad, mut first) = (0usize, None);
-        let step = band_rows.max(1);
-        let mut y = 0;
-        while y < self.height {
-            let y1 = (y + step).min(self.height);
-            let band = self.rows(y, y1)?;
-            for (i, &v) in band.data.iter().enumerate() {
+        let (mut bad, mut first): (usize, Option<(usize, usize)>) = (0, None);
+        let mut visit = |data: &[f32], width: usize, x0: usize, y0: usize| {
+            for (i, &v) in data.iter().enumerate() {
                 if v.is_finite() {
                     let v = f64::from(v);
                     sum += v;
@@ -303,12 +356,33 @@ impl Source {
                     n += 1;
                 } else {
                     bad += 1;
-                    first.get_or_insert((i % self.width, y + i / self.width));
+                    let at = (y0 + i / width, x0 + i % width);
+                    if first.is_none_or(|f| at < f) {
+                        first = Some(at);
+                    }
                 }
             }
-            y = y1;
+        };
+        let facts = Facts {
+            path: &self.path,
+            w: self.width,
+            h: self.height,
+            bands: self.bands,
+            bits: self.bit_depth,
+        };
+        match &mut self.kind {
+            Kind::Memory(p) => visit(&p.data, p.width, 0, 0),
+            Kind::Tiff(t) => {
+                let down = facts.h.div_ceil(t.chunk_h);
+                for cy in 0..down {
+                    for cx in 0..t.across {
+                        let c = t.decode_chunk(facts, cx, cy, (0, facts.w))?;
+                        visit(&c.data, c.x1 - c.x0, c.x0, c.y0);
+                    }
+                }
+            }
         }
-        if let Some((x, y)) = first {
+        if let Some((y, x)) = first {
             return Err(cbem::Error::NonFinite {
                 path: self.path.clone(),
                 count: bad,
@@ -330,111 +404,160 @@ impl Source {
     }
 }
 
-impl TiffRows {
-    #[allow(clippy::too_many_arguments)] // the view's fixed facts, passed to avoid a self-borrow
-    fn ensure(
+impl TiffChunks {
+    fn window(
         &mut self,
-        path: &Path,
-        w: usize,
-        h: usize,
-        bands: usize,
-        bits: u8,
+        f: Facts<'_>,
+        x0: usize,
+        x1: usize,
         y0: usize,
         y1: usize,
-    ) -> Result<()> {
-        if y0 < self.buf_y0 {
-            self.buf.clear();
-            self.buf_y0 = 0;
-            self.buf_y1 = 0;
-        }
-        if y0 > self.buf_y0 {
-            let drop_rows = (y0 - self.buf_y0).min(self.buf_y1 - self.buf_y0);
-            self.buf.drain(..drop_rows * w);
-            self.buf_y0 += drop_rows;
-            if self.buf_y0 == self.buf_y1 {
-                // Skip whole chunk rows that are not needed at all.
-                let start = (y0 / self.chunk_h) * self.chunk_h;
-                self.buf_y0 = start;
-                self.buf_y1 = start;
+    ) -> Result<Plane> {
+        let (cw, ch) = (self.chunk_w, self.chunk_h);
+        // The columns of chunk cx this window needs.
+        let need = |cx: usize| (x0.max(cx * cw), x1.min((cx + 1) * cw));
+        self.cache.retain(|c| {
+            let (a, b) = need(c.cx);
+            c.y0 < y1 && y0 < c.y1 && a < b && c.x0 <= a && b <= c.x1
+        });
+        let (ww, wh) = (x1 - x0, y1 - y0);
+        let mut out = vec![0.0f32; ww * wh];
+        for cy in y0 / ch..=(y1 - 1) / ch {
+            for cx in x0 / cw..=(x1 - 1) / cw {
+                let slot = match self.cache.iter().position(|c| c.cx == cx && c.cy == cy) {
+                    Some(s) => s,
+                    None => {
+                        let keep = (
+                            x0.saturating_sub(STRIP_LOOKAHEAD),
+                            (x1 + STRIP_LOOKAHEAD).min(f.w),
+                        );
+                        let c = self.decode_chunk(f, cx, cy, keep)?;
+                        self.cache.push(c);
+                        self.cache.len() - 1
+                    }
+                };
+                let c = &self.cache[slot];
+                let (a, b) = need(cx);
+                let cwid = c.x1 - c.x0;
+                for y in y0.max(c.y0)..y1.min(c.y1) {
+                    let src = (y - c.y0) * cwid + (a - c.x0);
+                    let dst = (y - y0) * ww + (a - x0);
+                    out[dst..dst + (b - a)].copy_from_slice(&c.data[src..src + (b - a)]);
+                }
             }
         }
-        while self.buf_y1 < y1 {
-            let row = self.buf_y1 / self.chunk_h;
-            let rows = self.decode_chunk_row(path, w, h, bands, bits, row)?;
-            self.buf.extend_from_slice(&rows);
-            self.buf_y1 = ((row + 1) * self.chunk_h).min(h);
-        }
-        if y0 > self.buf_y0 {
-            self.buf.drain(..(y0 - self.buf_y0) * w);
-            self.buf_y0 = y0;
-        }
-        Ok(())
+        Ok(Plane {
+            width: ww,
+            height: wh,
+            data: out,
+        })
     }
 
-    /// Decodes chunk row `row` (one strip, or one row of tiles) into intensity.
-    fn decode_chunk_row(
+    /// Decodes chunk (cx, cy) (a strip, or a tile) into intensity, keeping only the columns in
+    /// `keep` (clipped to the chunk).
+    fn decode_chunk(
         &mut self,
-        path: &Path,
-        w: usize,
-        h: usize,
-        bands: usize,
-        bits: u8,
-        row: usize,
-    ) -> Result<Vec<f32>> {
-        let y0 = row * self.chunk_h;
-        let nrows = self.chunk_h.min(h - y0);
-        let used = bands.min(3);
-        let scale = match bits {
+        f: Facts<'_>,
+        cx: usize,
+        cy: usize,
+        keep: (usize, usize),
+    ) -> Result<Cached> {
+        let path = f.path;
+        let cx0 = cx * self.chunk_w;
+        let y0 = cy * self.chunk_h;
+        let nrows = self.chunk_h.min(f.h - y0);
+        let (k0, k1) = (keep.0.max(cx0), keep.1.min(cx0 + self.chunk_w).min(f.w));
+        if k0 >= k1 {
+            return Err(Error::Usage(format!(
+                "chunk {cx},{cy} has no columns in {}..{}",
+                keep.0, keep.1
+            )));
+        }
+        let cols = k1 - k0;
+        let used = f.bands.min(3);
+        let scale = match f.bits {
             8 => 255.0,
             16 => 65535.0,
             _ => 1.0,
         };
-        let mut out = vec![0.0f32; nrows * w];
-        for c in 0..self.across {
-            let planes = if self.planar { used } else { 1 };
-            for p in 0..planes {
-                let idx = p * self.chunks_per_plane + row * self.across + c;
-                let idx32 = u32::try_from(idx).map_err(|_| decode_err(path, "too many chunks"))?;
-                let (dw, dh) = self
-                    .dec
-                    .image_chunk_data_dims(idx32)
-                    .map_err(|e| tiff_err(path, e))?;
-                let data = self
-                    .dec
-                    .read_chunk(idx32)
-                    .map_err(|e| tiff_err(path, e))?;
-                let spp = if self.planar { 1 } else { bands };
-                let take = if self.planar { 1 } else { used };
-                let x0 = c * self.chunk_w;
-                let samples = |i: usize| -> Option<f32> {
-                    match &data {
-                        DecodingResult::U8(v) => v.get(i).map(|&s| f32::from(s)),
-                        DecodingResult::U16(v) => v.get(i).map(|&s| f32::from(s)),
-                        DecodingResult::F32(v) => v.get(i).copied(),
-                        _ => None,
-                    }
-                };
-                // The decoder strips tile padding: rows are `dw` pixels apart.
-                for yy in 0..dh.min(nrows) {
-                    for xx in 0..dw.min(w - x0) {
-                        let base = (yy * dw + xx) * spp;
-                        let mut s = 0.0f32;
-                        for b in 0..take {
-                            s += samples(base + b).ok_or_else(|| {
-                                decode_err(path, format!("chunk {idx} decoded short or with an unexpected sample type"))
-                            })?;
-                        }
-                        out[yy * w + x0 + xx] += s;
-                    }
+        let mut out = vec![0.0f32; nrows * cols];
+        let planes = if self.planar { used } else { 1 };
+        let spp = if self.planar { 1 } else { f.bands };
+        let take = if self.planar { 1 } else { used };
+        for p in 0..planes {
+            let idx = p * self.chunks_per_plane + cy * self.across + cx;
+            let idx32 = u32::try_from(idx).map_err(|_| decode_err(path, "too many chunks"))?;
+            let (dw, dh) = self
+                .dec
+                .image_chunk_data_dims(idx32)
+                .map_err(|e| tiff_err(path, e))?;
+            let data = self.dec.read_chunk(idx32).map_err(|e| tiff_err(path, e))?;
+            // The decoder strips tile padding: rows are `dw` pixels apart.
+            let rows = dh.min(nrows);
+            let (c0, c1) = (k0 - cx0, (k1 - cx0).min(dw));
+            let short = || {
+                decode_err(
+                    path,
+                    format!("chunk {idx} decoded short or with an unexpected sample type"),
+                )
+            };
+            match &data {
+                DecodingResult::U8(v) => {
+                    accumulate(v, f32::from, &mut out, cols, rows, dw, (c0, c1), spp, take)
                 }
+                DecodingResult::U16(v) => {
+                    accumulate(v, f32::from, &mut out, cols, rows, dw, (c0, c1), spp, take)
+                }
+                DecodingResult::F32(v) => {
+                    accumulate(v, |s| s, &mut out, cols, rows, dw, (c0, c1), spp, take)
+                }
+                _ => None,
             }
+            .ok_or_else(short)?;
         }
         let inv = 1.0 / (scale * used as f32);
         for v in &mut out {
             *v *= inv;
         }
-        Ok(out)
+        Ok(Cached {
+            cx,
+            cy,
+            x0: k0,
+            x1: k1,
+            y0,
+            y1: y0 + nrows,
+            data: out,
+        })
     }
+}
+
+/// Adds the first `take` samples of every pixel in columns [c0, c1) of the first `rows` rows of
+/// a decoded chunk (`dw` pixels a row, `spp` samples a pixel) to `out` (`cols` a row, column c0
+/// first). `None` if the chunk is shorter than its dimensions say.
+#[allow(clippy::too_many_arguments)] // a chunk's layout, spelled out
+fn accumulate<T: Copy>(
+    v: &[T],
+    conv: impl Fn(T) -> f32,
+    out: &mut [f32],
+    cols: usize,
+    rows: usize,
+    dw: usize,
+    (c0, c1): (usize, usize),
+    spp: usize,
+    take: usize,
+) -> Option<()> {
+    for yy in 0..rows {
+        for xx in c0..c1 {
+            let base = (yy * dw + xx) * spp;
+            let px = v.get(base..base + take)?;
+            let mut s = 0.0f32;
+            for &b in px {
+                s += conv(b);
+            }
+            out[yy * cols + xx - c0] += s;
+        }
+    }
+    Some(())
 }
 
 /// The decoder's data dimensions of a chunk without its panicking accessor.
@@ -494,390 +617,18 @@ fn read_geo<R: std::io::Read + std::io::Seek>(
     Ok(if geo.is_empty() { None } else { Some(geo) })
 }
 
-/// Sample type of a [`StripWriter`] output.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SampleType {
-    /// IEEE float32 (disparity, score).
-    F32,
-    /// Unsigned 8-bit (masks).
-    U8,
-}
-
-impl SampleType {
-    fn bytes(self) -> usize {
-        match self {
-            SampleType::F32 => 4,
-            SampleType::U8 => 1,
-        }
-    }
-}
-
-/// Raw strip bytes above which the strip is kept around 256 KiB: small enough that a strip of a
-/// 40 000-pixel-wide scene is a few rows, big enough that deflate has context.
-const STRIP_BYTES: usize = 256 * 1024;
-
-/// A single-band TIFF written strip by strip to a temporary sibling and renamed into place by
-/// [`StripWriter::finish`]; dropped unfinished (an error anywhere), it deletes the temporary file,
-/// so a failed run never leaves a partial output under the final name.
-///
-/// Rows are pushed in order in any grouping; full strips are deflated and written at once, so
-/// memory is one strip. The IFD goes at the end (its offset is patched into the header), which is
-/// what makes writing in one forward pass possible. Files whose raw size could pass 4 GiB are
-/// written as BigTIFF, which GDAL and QGIS read like classic TIFF.
-pub struct StripWriter {
-    path: PathBuf,
-    tmp: PathBuf,
-    out: Option<BufWriter<File>>,
-    width: usize,
-    height: usize,
-    sample: SampleType,
-    big: bool,
-    rows_per_strip: usize,
-    pending: Vec<u8>,
-    rows_done: usize,
-    pos: u64,
-    offsets: Vec<u64>,
-    counts: Vec<u64>,
-    nodata: Option<String>,
-    geo: Option<GeoTags>,
-}
-
-impl StripWriter {
-    /// Creates the temporary file next to `path`. `nodata` becomes the GDAL_NODATA tag; `geo` the
-    /// GeoTIFF tags (the left view's, so the output overlays it in QGIS and GDAL).
-    pub fn create(
-        path: &Path,
-        width: usize,
-        height: usize,
-        sample: SampleType,
-        nodata: Option<&str>,
-        geo: Option<&GeoTags>,
-    ) -> Result<StripWriter> {
-        if width == 0 || height == 0 || u32::try_from(width.max(height)).is_err() {
-            return Err(Error::Usage(format!(
-                "{}: bad output size {width}x{height}",
-                path.display()
-            )));
-        }
-        let tmp = cbem::fsutil::temp_path(path);
-        let file = File::create(&tmp).map_err(|e| io_err(path, e))?;
-        let raw = (width * height * sample.bytes()) as u64;
-        let big = raw > (3u64 << 30);
-        let row_bytes = width * sample.bytes();
-        let rows_per_strip = (STRIP_BYTES / row_bytes).clamp(1, height);
-        let mut w = StripWriter {
-            path: path.to_path_buf(),
-            tmp,
-            out: Some(BufWriter::new(file)),
-            width,
-            height,
-            sample,
-            big,
-            rows_per_strip,
-            pending: Vec::with_capacity(rows_per_strip * row_bytes),
-            rows_done: 0,
-            pos: 0,
-            offsets: Vec::new(),
-            counts: Vec::new(),
-            nodata: nodata.map(str::to_string),
-            geo: geo.cloned(),
-        };
-        let header: Vec<u8> = if big {
-            let mut h = b"II\x2b\x00\x08\x00\x00\x00".to_vec();
-            h.extend_from_slice(&0u64.to_le_bytes());
-            h
-        } else {
-            b"II\x2a\x00\x00\x00\x00\x00".to_vec()
-        };
-        w.write(&header)?;
-        Ok(w)
-    }
-
-    /// The final path.
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
-    fn write(&mut self, bytes: &[u8]) -> Result<()> {
-        let out = self.out.as_mut().expect("writer used after finish");
-        out.write_all(bytes).map_err(|e| io_err(&self.path, e))?;
-        self.pos += bytes.len() as u64;
-        Ok(())
-    }
-
-    /// Appends whole rows of f32 samples (`rows.len()` a multiple of the width).
-    pub fn push_f32(&mut self, rows: &[f32]) -> Result<()> {
-        debug_assert_eq!(self.sample, SampleType::F32);
-        let mut bytes = Vec::with_capacity(rows.len() * 4);
-        for v in rows {
-            bytes.extend_from_slice(&v.to_le_bytes());
-        }
-        self.push_bytes(&bytes, rows.len())
-    }
-
-    /// Appends whole rows of u8 samples.
-    pub fn push_u8(&mut self, rows: &[u8]) -> Result<()> {
-        debug_assert_eq!(self.sample, SampleType::U8);
-        self.push_bytes(rows, rows.len())
-    }
-
-    fn push_bytes(&mut self, bytes: &[u8], samples: usize) -> Result<()> {
-        if samples % self.width != 0 || self.rows_done + samples / self.width > self.height {
-            return Err(Error::Usage(format!(
-                "{}: {samples} samples do not continue a {}x{} image at row {}",
-                self.path.display(),
-                self.width,
-                self.height,
-                self.rows_done
-            )));
-        }
-        let strip_bytes = self.rows_per_strip * self.width * self.sample.bytes();
-        let mut rest = bytes;
-        while !rest.is_empty() {
-            let room = strip_bytes - self.pending.len();
-            let take = room.min(rest.len());
-            self.pending.extend_from_slice(&rest[..take]);
-            rest = &rest[take..];
-            if self.pending.len() == strip_bytes {
-                self.flush_strip()?;
-            }
-        }
-        self.rows_done += samples / self.width;
-        Ok(())
-    }
-
-    fn flush_strip(&mut self) -> Result<()> {
-        use tiff::encoder::compression::{CompressionAlgorithm, Deflate, DeflateLevel};
-        if self.pending.is_empty() {
-            return Ok(());
-        }
-        let mut packed = Vec::with_capacity(self.pending.len() / 2);
-        Deflate::with_level(DeflateLevel::Fast)
-            .write_to(&mut packed, &self.pending)
-            .map_err(|e| io_err(&self.path, e))?;
-        self.pending.clear();
-        self.offsets.push(self.pos);
-        self.counts.push(packed.len() as u64);
-        self.write(&packed)?;
-        // Keep the next offsets word aligned, as TIFF readers prefer.
-        if self.pos % 2 == 1 {
-            self.write(&[0])?;
-        }
-        Ok(())
-    }
-
-    /// Writes the last strip and the IFD, syncs, and renames the file into place.
-    pub fn finish(mut self) -> Result<()> {
-        if self.rows_done != self.height {
-            return Err(Error::Usage(format!(
-                "{}: only {} of {} rows were written",
-                self.path.display(),
-                self.rows_done,
-                self.height
-            )));
-        }
-        self.flush_strip()?;
-        let ifd_pos = self.pos;
-        let ifd = self.build_ifd(ifd_pos);
-        self.write(&ifd)?;
-        let mut out = self.out.take().expect("writer used after finish");
-        let path = self.path.clone();
-        let patch = |out: &mut BufWriter<File>, big: bool| -> std::io::Result<()> {
-            if big {
-                out.seek(SeekFrom::Start(8))?;
-                out.write_all(&ifd_pos.to_le_bytes())?;
-            } else {
-                out.seek(SeekFrom::Start(4))?;
-                out.write_all(&(ifd_pos as u32).to_le_bytes())?;
-            }
-            out.flush()?;
-            out.get_ref().sync_all()
-        };
-        patch(&mut out, self.big).map_err(|e| io_err(&path, e))?;
-        drop(out);
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| io_err(&path, e))?;
-        self.tmp = PathBuf::new();
-        Ok(())
-    }
-
-    /// The IFD plus its out-of-line values, laid out to start at `at`.
-    fn build_ifd(&self, at: u64) -> Vec<u8> {
-        // (tag, type, count, little-endian value bytes); types: 2 ASCII, 3 SHORT, 4 LONG,
-        // 12 DOUBLE, 16 LONG8.
-        let mut entries: Vec<(u16, u16, u64, Vec<u8>)> = Vec::new();
-        let short = |v: u16| v.to_le_bytes().to_vec();
-        let long = |v: u32| v.to_le_bytes().to_vec();
-        entries.push((256, 4, 1, long(self.width as u32)));
-        entries.push((257, 4, 1, long(self.height as u32)));
-        let bits = (self.sample.bytes() * 8) as u16;
-        entries.push((258, 3, 1, short(bits)));
-        entries.push((259, 3, 1, short(8))); // Adobe deflate
-        entries.push((262, 3, 1, short(1))); // BlackIsZero
-        let offs: Vec<u8>;
-        let cnts: Vec<u8>;
-        let (off_type, n) = (if self.big { 16 } else { 4 }, self.offsets.len() as u64);
-        if self.big {
-            offs = self.offsets.iter().flat_map(|v| v.to_le_bytes()).collect();
-            cnts = self.counts.iter().flat_map(|v| v.to_le_bytes()).collect();
-        } else {
-            offs = self
-                .offsets
-                .iter()
-                .flat_map(|v| (*v as u32).to_le_bytes())
-                .collect();
-            cnts = self
-                .counts
-                .iter()
-                .flat_map(|v| (*v as u32).to_le_bytes())
-                .collect();
-        }
-        entries.push((273, off_type, n, offs));
-        entries.push((277, 3, 1, short(1)));
-        entries.push((278, 4, 1, long(self.rows_per_strip as u32)));
-        entries.push((279, off_type, n, cnts));
-        entries.push((284, 3, 1, short(1)));
-        let format = match self.sample {
-            SampleType::F32 => 3,
-            SampleType::U8 => 1,
-        };
-        entries.push((339, 3, 1, short(format)));
-        let doubles = |v: &[f64]| v.iter().flat_map(|d| d.to_le_bytes()).collect::<Vec<u8>>();
-        if let Some(g) = &self.geo {
-            if let Some(v) = &g.pixel_scale {
-                entries.push((33550, 12, v.len() as u64, doubles(v)));
-            }
-            if let Some(v) = &g.tiepoint {
-                entries.push((33922, 12, v.len() as u64, doubles(v)));
-            }
-            if let Some(v) = &g.transformation {
-                entries.push((34264, 12, v.len() as u64, doubles(v)));
-            }
-            if let Some(v) = &g.key_directory {
-                let b: Vec<u8> = v.iter().flat_map(|s| s.to_le_bytes()).collect();
-                entries.push((34735, 3, v.len() as u64, b));
-            }
-            if let Some(v) = &g.double_params {
-                entries.push((34736, 12, v.len() as u64, doubles(v)));
-            }
-            if let Some(s) = &g.ascii_params {
-                let mut b = s.trim_end_matches('\0').as_bytes().to_vec();
-                b.push(0);
-                entries.push((34737, 2, b.len() as u64, b));
-            }
-        }
-        if let Some(s) = &self.nodata {
-            let mut b = s.as_bytes().to_vec();
-            b.push(0);
-            entries.push((42113, 2, b.len() as u64, b));
-        }
-        entries.sort_by_key(|e| e.0);
-
-        let (entry_len, count_len, next_len, inline) = if self.big {
-            (20u64, 8u64, 8u64, 8usize)
-        } else {
-            (12, 2, 4, 4)
-        };
-        let table_len = count_len + entry_len * entries.len() as u64 + next_len;
-        let mut extra: Vec<u8> = Vec::new();
-        let mut table: Vec<u8> = Vec::new();
-        if self.big {
-            table.extend_from_slice(&(entries.len() as u64).to_le_bytes());
-        } else {
-            table.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-        }
-        for (tag, ty, count, bytes) in &entries {
-            table.extend_from_slice(&tag.to_le_bytes());
-            table.extend_from_slice(&ty.to_le_bytes());
-            if self.big {
-                table.extend_from_slice(&count.to_le_bytes());
-            } else {
-                table.extend_from_slice(&(*count as u32).to_le_bytes());
-            }
-            if bytes.len() <= inline {
-                let mut v = bytes.clone();
-                v.resize(inline, 0);
-                table.extend_from_slice(&v);
-            } else {
-                let off = at + table_len + extra.len() as u64;
-                if self.big {
-                    table.extend_from_slice(&off.to_le_bytes());
-                } else {
-                    table.extend_from_slice(&(off as u32).to_le_bytes());
-                }
-                extra.extend_from_slice(bytes);
-                if extra.len() % 2 == 1 {
-                    extra.push(0);
-                }
-            }
-        }
-        table.extend(std::iter::repeat_n(0u8, next_len as usize));
-        table.extend_from_slice(&extra);
-        table
-    }
-}
-
-impl Drop for StripWriter {
-    fn drop(&mut self) {
-        if !self.tmp.as_os_str().is_empty() {
-            self.out.take();
-            let _ = std::fs::remove_file(&self.tmp);
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    #[test]
-    fn strip_writer_round_trips_through_the_tiff_crate_with_tags() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("o.tif");
-        let (w, h) = (300usize, 517usize);
-        let data: Vec<f32> = (0..w * h).map(|i| (i % 977) as f32 * 0.25 - 50.0).collect();
-        let geo = GeoTags {
-            pixel_scale: Some(vec![0.5, 0.5, 0.0]),
-            tiepoint: Some(vec![0.0, 0.0, 0.0, 1.0, 2.0, 0.0]),
-            key_directory: Some(vec![1, 1, 0, 1, 3072, 0, 1, 32617]),
-            ascii_params: Some("WGS 84|".into()),
-            ..GeoTags::default()
-        };
-        let mut wr = StripWriter::create(&path, w, h, SampleType::F32, Some("-999"), Some(&geo))
-            .unwrap();
-        // Uneven groups of rows, as tile rows of different heights would push them.
-        let mut y = 0;
-        for step in [1usize, 200, 7, 309] {
-            wr.push_f32(&data[y * w..(y + step) * w]).unwrap();
-            y += step;
-        }
-        assert!(wr.rows_per_strip < h, "the test must span several strips");
-        wr.finish().unwrap();
-        let back = cbem::data::raster::read_disparity(&path).unwrap();
-        assert_eq!((back.width, back.height), (w, h));
-        assert_eq!(back.data, data);
-        let raster_geo = Source::open(&path).unwrap().geo;
-        assert_eq!(raster_geo.as_ref(), Some(&geo));
-        let mut dec = Decoder::new(File::open(&path).unwrap()).unwrap();
-        let nodata = dec.get_tag(Tag::GdalNodata).unwrap().into_string().unwrap();
-        assert_eq!(nodata.trim_end_matches('\0'), "-999");
-    }
-
-    #[test]
-    fn unfinished_writer_leaves_nothing_behind() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("o.tif");
-        let mut wr = StripWriter::create(&path, 10, 10, SampleType::U8, None, None).unwrap();
-        wr.push_u8(&[1; 30]).unwrap();
-        drop(wr);
-        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
-        let mut wr = StripWriter::create(&path, 10, 10, SampleType::U8, None, None).unwrap();
-        wr.push_u8(&[1; 30]).unwrap();
-        assert!(wr.finish().is_err(), "finishing a short image must fail");
-        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
-    }
-
     /// A hand-made uncompressed tiled RGB TIFF (the `tiff` encoder writes strips only).
-    fn tiled_rgb16(path: &Path, w: usize, h: usize, tile: usize, px: impl Fn(usize, usize, usize) -> u16) {
+    fn tiled_rgb16(
+        path: &Path,
+        w: usize,
+        h: usize,
+        tile: usize,
+        px: impl Fn(usize, usize, usize) -> u16,
+    ) {
         let (ta, td) = (w.div_ceil(tile), h.div_ceil(tile));
         let mut body: Vec<u8> = Vec::new();
         let mut offsets = Vec::new();
@@ -942,17 +693,105 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("t.tif");
         let (w, h) = (70usize, 53usize);
-        tiled_rgb16(&path, w, h, 16, |x, y, b| ((x * 911 + y * 37 + b * 5000) % 65536) as u16);
+        tiled_rgb16(&path, w, h, 16, |x, y, b| {
+            ((x * 911 + y * 37 + b * 5000) % 65536) as u16
+        });
         let whole = cbem::data::raster::read_raster(&path)
             .unwrap()
             .intensity(&path)
             .unwrap();
         let mut src = Source::open(&path).unwrap();
-        assert_eq!((src.width, src.height, src.bands, src.bit_depth), (w, h, 3, 16));
+        assert_eq!(
+            (src.width, src.height, src.bands, src.bit_depth),
+            (w, h, 3, 16)
+        );
         // Overlapping, increasing bands as the tiler requests them, then a step back.
         for (y0, y1) in [(0usize, 20usize), (10, 40), (35, 53), (3, 9)] {
             let band = src.rows(y0, y1).unwrap();
             assert_eq!(band.data, whole.data[y0 * w..y1 * w], "rows {y0}..{y1}");
+        }
+    }
+
+    /// (x0, x1, y0, y1) windows of a tiler's sweep: bands of `t` rows with margin `m`, windows of
+    /// `t` columns widened by `m` on both sides, left to right, then the mirrored sweep.
+    fn sweep(w: usize, h: usize, t: usize, m: usize) -> Vec<(usize, usize, usize, usize)> {
+        let mut out = Vec::new();
+        for y in (0..h).step_by(t) {
+            let (y0, y1) = (y.saturating_sub(m), (y + t + m).min(h));
+            let xs: Vec<usize> = (0..w).step_by(t).collect();
+            for &x in xs.iter().chain(xs.iter().rev()) {
+                out.push((x.saturating_sub(m), (x + t + m).min(w), y0, y1));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn tiled_tiff_windows_match_and_hold_only_the_tiles_under_the_window() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.tif");
+        let (w, h) = (150usize, 90usize);
+        tiled_rgb16(&path, w, h, 16, |x, y, b| {
+            ((x * 911 + y * 37 + b * 5000) % 65536) as u16
+        });
+        let whole = cbem::data::raster::read_raster(&path)
+            .unwrap()
+            .intensity(&path)
+            .unwrap();
+        let mut src = Source::open(&path).unwrap();
+        for (x0, x1, y0, y1) in sweep(w, h, 32, 9) {
+            let win = src.window(x0, x1, y0, y1).unwrap();
+            let want = whole.crop(x0, y0, x1 - x0, y1 - y0);
+            assert_eq!((win.width, win.height), (want.width, want.height));
+            assert_eq!(win.data, want.data, "window {x0}..{x1} x {y0}..{y1}");
+            // Only the 16 px tiles under the window are kept: at most one tile of slack per side.
+            let bound = (x1 - x0 + 30) * (y1 - y0 + 30);
+            assert!(src.cached_samples() <= bound, "{}", src.cached_samples());
+        }
+        // A full-width request still works and a window clipped at the image edge is clipped.
+        assert_eq!(src.rows(80, 90).unwrap().data, whole.data[80 * w..]);
+        assert_eq!(src.window(140, 999, 0, 2).unwrap().width, 10);
+        assert!(src.window(150, 160, 0, 2).is_err());
+    }
+
+    #[test]
+    fn striped_tiff_windows_keep_only_nearby_columns_of_each_strip() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.tif");
+        let (w, h) = (3 * STRIP_LOOKAHEAD + 100, 40usize);
+        let data: Vec<u16> = (0..w * h * 3)
+            .map(|i| ((i / 3 * 7919 + i % 3 * 3001) % 65536) as u16)
+            .collect();
+        let file = File::create(&path).unwrap();
+        let mut enc = tiff::encoder::TiffEncoder::new(file)
+            .unwrap()
+            .with_compression(tiff::encoder::Compression::Deflate(
+                tiff::encoder::DeflateLevel::Fast,
+            ));
+        let mut img = enc
+            .new_image::<tiff::encoder::colortype::RGB16>(w as u32, h as u32)
+            .unwrap();
+        img.rows_per_strip(3).unwrap();
+        img.write_data(&data).unwrap();
+        let whole = cbem::data::raster::read_raster(&path)
+            .unwrap()
+            .intensity(&path)
+            .unwrap();
+        let mut src = Source::open(&path).unwrap();
+        for (x0, x1, y0, y1) in sweep(w, h, 256, 40) {
+            let win = src.window(x0, x1, y0, y1).unwrap();
+            assert_eq!(
+                win.data,
+                whole.crop(x0, y0, x1 - x0, y1 - y0).data,
+                "window {x0}..{x1} x {y0}..{y1}"
+            );
+            // Columns: the window plus the lookahead on each side; rows: one strip of slack.
+            let bound = (x1 - x0 + 2 * STRIP_LOOKAHEAD) * (y1 - y0 + 4);
+            assert!(src.cached_samples() <= bound, "{}", src.cached_samples());
+            assert!(
+                src.cached_samples() < w * (y1 - y0),
+                "must not hold full strips"
+            );
         }
     }
 
@@ -997,7 +836,7 @@ mod tests {
         let mut wr = StripWriter::create(&path, w, h, SampleType::F32, None, None).unwrap();
         wr.push_f32(&data).unwrap();
         wr.finish().unwrap();
-        let err = Source::open(&path).unwrap().scan(2).unwrap_err().to_string();
+        let err = Source::open(&path).unwrap().scan().unwrap_err().to_string();
         assert!(err.contains("2 non-finite"), "{err}");
         assert!(err.contains("x=4, y=3"), "{err}");
         let mut ok = Source::open(&path).unwrap();

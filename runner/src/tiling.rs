@@ -12,6 +12,7 @@
 //! standardisation (see `cbem-run infer --help` and the crate README for measured agreement).
 
 use crate::error::Result;
+use crate::stream::Source;
 use cbem::data::raster::Plane;
 
 /// How a scene is cut into tiles.
@@ -34,7 +35,14 @@ pub struct Plan {
 impl Plan {
     /// A plan for a `width` x `height` scene searched over [dmin, dmax) in the coordinates of the
     /// (shifted) right view the model sees. `tile` 0 means one tile covering the whole scene.
-    pub fn new(width: usize, height: usize, tile: usize, margin: usize, dmin: f32, dmax: f32) -> Plan {
+    pub fn new(
+        width: usize,
+        height: usize,
+        tile: usize,
+        margin: usize,
+        dmin: f32,
+        dmax: f32,
+    ) -> Plan {
         let tile = if tile == 0 { width.max(height) } else { tile };
         Plan {
             width,
@@ -63,7 +71,10 @@ impl Plan {
 
     /// Rows that must be read for the interior rows [y0, y1).
     pub fn context_rows(&self, y0: usize, y1: usize) -> (usize, usize) {
-        (y0.saturating_sub(self.margin), (y1 + self.margin).min(self.height))
+        (
+            y0.saturating_sub(self.margin),
+            (y1 + self.margin).min(self.height),
+        )
     }
 
     /// Columns fed to the model for the interior columns [x0, x1).
@@ -81,92 +92,134 @@ fn spans(n: usize, step: usize) -> Vec<(usize, usize)> {
         .collect()
 }
 
-/// Columns [u0, u1) of `band`, every row.
-fn crop_cols(band: &Plane, u0: usize, u1: usize) -> Plane {
-    let w = u1 - u0;
-    let mut data = Vec::with_capacity(w * band.height);
-    for row in band.data.chunks_exact(band.width) {
-        data.extend_from_slice(&row[u0..u1]);
+/// Something that yields windows of an intensity image: a [`Source`] streaming a file, a
+/// [`Plane`] in memory, or a [`Flipped`] view of either.
+pub trait Window {
+    /// Columns.
+    fn width(&self) -> usize;
+    /// Columns [x0, x1) and rows [y0, y1) as a plane (both ranges inside the image).
+    fn window(&mut self, x0: usize, x1: usize, y0: usize, y1: usize) -> Result<Plane>;
+}
+
+impl Window for Source {
+    fn width(&self) -> usize {
+        self.width
     }
-    Plane {
-        width: w,
-        height: band.height,
-        data,
+
+    fn window(&mut self, x0: usize, x1: usize, y0: usize, y1: usize) -> Result<Plane> {
+        Source::window(self, x0, x1, y0, y1)
     }
 }
 
-/// Columns [u0, u1) of `band` shifted by `shift`: column x holds the band's column x - shift,
-/// clamped to the edge (edge replication is the least surprising fill for a few pixels).
-fn crop_cols_shifted(band: &Plane, u0: usize, u1: usize, shift: i64) -> Plane {
+impl Window for Plane {
+    fn width(&self) -> usize {
+        self.width
+    }
+
+    fn window(&mut self, x0: usize, x1: usize, y0: usize, y1: usize) -> Result<Plane> {
+        Ok(self.crop(x0, y0, x1 - x0, y1 - y0))
+    }
+}
+
+/// A view mirrored left to right: its column x is the inner view's column width - 1 - x.
+pub struct Flipped<'a, W: Window>(pub &'a mut W);
+
+impl<W: Window> Window for Flipped<'_, W> {
+    fn width(&self) -> usize {
+        self.0.width()
+    }
+
+    fn window(&mut self, x0: usize, x1: usize, y0: usize, y1: usize) -> Result<Plane> {
+        let w = self.0.width();
+        Ok(self.0.window(w - x1, w - x0, y0, y1)?.flip_x())
+    }
+}
+
+/// Columns [u0, u1) x rows [y0, y1) of `view` shifted by `shift`: column x holds the view's
+/// column x - shift, clamped to the edge (edge replication is the least surprising fill for a
+/// few pixels). Only the columns that are actually used are read.
+fn shifted_window<W: Window>(
+    view: &mut W,
+    (u0, u1): (usize, usize),
+    (y0, y1): (usize, usize),
+    shift: i64,
+) -> Result<Plane> {
     if shift == 0 {
-        return crop_cols(band, u0, u1);
+        return view.window(u0, u1, y0, y1);
     }
+    let last = view.width() as i64 - 1;
+    let src = |x: usize| (x as i64 - shift).clamp(0, last) as usize;
+    let (a, b) = (src(u0), src(u1 - 1) + 1);
+    let part = view.window(a, b, y0, y1)?;
     let w = u1 - u0;
-    let last = band.width as i64 - 1;
-    let mut data = Vec::with_capacity(w * band.height);
-    for row in band.data.chunks_exact(band.width) {
-        data.extend((u0..u1).map(|x| row[(x as i64 - shift).clamp(0, last) as usize]));
+    let mut data = Vec::with_capacity(w * part.height);
+    for row in part.data.chunks_exact(part.width) {
+        data.extend((u0..u1).map(|x| row[src(x) - a]));
     }
-    Plane {
+    Ok(Plane {
         width: w,
-        height: band.height,
+        height: part.height,
         data,
-    }
+    })
 }
 
-/// Runs `model` tile by tile over one band and returns (disparity, sigma) for the interior rows
-/// [y0, y1), full width.
+/// One finished tile: (disparity, sigma) over the interior [x0, x1) x [y0, y1).
+#[derive(Debug)]
+pub struct TileOut {
+    /// Interior columns.
+    pub cols: (usize, usize),
+    /// Interior rows.
+    pub rows: (usize, usize),
+    /// Disparity (the shift added back), `cols` wide and `rows` high.
+    pub disp: Plane,
+    /// The model's sigma, same size.
+    pub sigma: Plane,
+}
+
+/// Runs `model` tile by tile over the band of interior rows [y0, y1), left to right, and hands
+/// every finished tile to `on_tile`.
 ///
-/// `left` and `right` hold the context rows [ya, ya + left.height) from [`Plan::context_rows`].
-/// The right view is shifted by `shift` pixels before the model sees it (the runtime disparity
-/// range, see [`crate::scene`]) and `shift` is added to the returned disparity. `on_tile` is
-/// called after every tile, for the progress bar.
-#[allow(clippy::too_many_arguments)] // the band, its placement and the two callbacks
-pub fn run_band<F, P>(
+/// Each tile reads only its own window of both views ([`Plan::window_cols`] x
+/// [`Plan::context_rows`]), so memory is a few tiles whatever the scene's size. The right view
+/// is shifted by `shift` pixels before the model sees it (the runtime disparity range, see
+/// [`crate::scene`]) and `shift` is added to the returned disparity.
+pub fn run_band<L, R, F, P>(
     plan: &Plan,
-    left: &Plane,
-    right: &Plane,
-    ya: usize,
+    left: &mut L,
+    right: &mut R,
     (y0, y1): (usize, usize),
     shift: i64,
     mut model: F,
     mut on_tile: P,
-) -> Result<(Plane, Plane)>
+) -> Result<()>
 where
+    L: Window,
+    R: Window,
     F: FnMut(&Plane, &Plane) -> Result<(Plane, Plane)>,
-    P: FnMut(),
+    P: FnMut(TileOut) -> Result<()>,
 {
-    let w = plan.width;
-    let rows = y1 - y0;
-    let mut disp = vec![0.0f32; w * rows];
-    let mut sigma = vec![0.0f32; w * rows];
+    let (ya, yb) = plan.context_rows(y0, y1);
     for (x0, x1) in plan.cols() {
         let (u0, u1) = plan.window_cols(x0, x1);
-        let l = crop_cols(left, u0, u1);
-        let r = crop_cols_shifted(right, u0, u1, shift);
+        let l = left.window(u0, u1, ya, yb)?;
+        let r = shifted_window(right, (u0, u1), (ya, yb), shift)?;
         let (d, s) = model(&l, &r)?;
+        let (tw, th) = (x1 - x0, y1 - y0);
+        let mut disp = Vec::with_capacity(tw * th);
+        let mut sigma = Vec::with_capacity(tw * th);
         for y in y0..y1 {
             let src = (y - ya) * d.width + (x0 - u0);
-            let dst = (y - y0) * w + x0;
-            for k in 0..x1 - x0 {
-                disp[dst + k] = d.data[src + k] + shift as f32;
-                sigma[dst + k] = s.data[src + k];
-            }
+            disp.extend(d.data[src..src + tw].iter().map(|v| v + shift as f32));
+            sigma.extend_from_slice(&s.data[src..src + tw]);
         }
-        on_tile();
+        on_tile(TileOut {
+            cols: (x0, x1),
+            rows: (y0, y1),
+            disp: Plane::new(tw, th, disp),
+            sigma: Plane::new(tw, th, sigma),
+        })?;
     }
-    Ok((
-        Plane {
-            width: w,
-            height: rows,
-            data: disp,
-        },
-        Plane {
-            width: w,
-            height: rows,
-            data: sigma,
-        },
-    ))
+    Ok(())
 }
 
 #[cfg(test)]
@@ -179,7 +232,9 @@ mod tests {
     fn mock(r: i64) -> impl FnMut(&Plane, &Plane) -> Result<(Plane, Plane)> {
         move |l: &Plane, rt: &Plane| {
             let (w, h) = (l.width as i64, l.height as i64);
-            let at = |p: &Plane, x: i64, y: i64| p.data[(y.clamp(0, h - 1) * w + x.clamp(0, w - 1)) as usize];
+            let at = |p: &Plane, x: i64, y: i64| {
+                p.data[(y.clamp(0, h - 1) * w + x.clamp(0, w - 1)) as usize]
+            };
             let mut d = Vec::new();
             let mut s = Vec::new();
             for y in 0..h {
@@ -190,11 +245,17 @@ mod tests {
                             acc += at(l, x + dx, y + dy);
                         }
                     }
-                    d.push(acc / ((2 * r + 1) * (2 * r + 1)) as f32 - at(rt, x - 20, y) + at(rt, x + 5, y));
+                    d.push(
+                        acc / ((2 * r + 1) * (2 * r + 1)) as f32 - at(rt, x - 20, y)
+                            + at(rt, x + 5, y),
+                    );
                     s.push(at(rt, x - 20, y));
                 }
             }
-            Ok((Plane::new(l.width, l.height, d), Plane::new(l.width, l.height, s)))
+            Ok((
+                Plane::new(l.width, l.height, d),
+                Plane::new(l.width, l.height, s),
+            ))
         }
     }
 
@@ -206,16 +267,23 @@ mod tests {
     }
 
     fn tiled(plan: &Plan, l: &Plane, r: &Plane, shift: i64, rad: i64) -> (Plane, usize) {
-        let mut out = Vec::new();
+        let (w, h) = (l.width, l.height);
+        let (mut l, mut r) = (l.clone(), r.clone());
+        let mut out = vec![f32::NAN; w * h];
         let mut calls = 0;
-        for (y0, y1) in plan.rows() {
-            let (ya, yb) = plan.context_rows(y0, y1);
-            let lb = l.crop(0, ya, l.width, yb - ya);
-            let rb = r.crop(0, ya, r.width, yb - ya);
-            let (d, _) = run_band(plan, &lb, &rb, ya, (y0, y1), shift, mock(rad), || calls += 1).unwrap();
-            out.extend(d.data);
+        for band in plan.rows() {
+            run_band(plan, &mut l, &mut r, band, shift, mock(rad), |t| {
+                calls += 1;
+                let (x0, x1) = t.cols;
+                for (k, y) in (t.rows.0..t.rows.1).enumerate() {
+                    out[y * w + x0..y * w + x1]
+                        .copy_from_slice(&t.disp.data[k * (x1 - x0)..(k + 1) * (x1 - x0)]);
+                }
+                Ok(())
+            })
+            .unwrap();
         }
-        (Plane::new(l.width, l.height, out), calls)
+        (Plane::new(w, h, out), calls)
     }
 
     #[test]
@@ -245,9 +313,15 @@ mod tests {
         let (l, r) = (scene(w, h, 1), scene(w, h, 99));
         let (whole, _) = tiled(&Plan::new(w, h, 0, 0, -5.0, 21.0), &l, &r, 0, 3);
         let (t, _) = tiled(&Plan::new(w, h, 32, 1, -5.0, 21.0), &l, &r, 0, 3);
-        assert_ne!(t.data, whole.data, "a 1 px margin cannot cover a radius-3 filter");
+        assert_ne!(
+            t.data, whole.data,
+            "a 1 px margin cannot cover a radius-3 filter"
+        );
         let (t, _) = tiled(&Plan::new(w, h, 32, 3, 0.0, 0.0), &l, &r, 0, 3);
-        assert_ne!(t.data, whole.data, "without widening the right crop misses x - 20");
+        assert_ne!(
+            t.data, whole.data,
+            "without widening the right crop misses x - 20"
+        );
     }
 
     #[test]
@@ -257,11 +331,35 @@ mod tests {
         let plan = Plan::new(w, h, 0, 0, -5.0, 21.0);
         let (shifted, _) = tiled(&plan, &l, &r, 6, 0);
         // Reference: shift the right view by hand, run once, add 6.
-        let r6 = crop_cols_shifted(&r, 0, w, 6);
+        let r6 = shifted_window(&mut r.clone(), (0, w), (0, h), 6).unwrap();
         let (d, _) = mock(0)(&l, &r6).unwrap();
         let want: Vec<f32> = d.data.iter().map(|v| v + 6.0).collect();
         assert_eq!(shifted.data, want);
         assert_eq!(r6.data[10], r.data[4]);
-        assert_eq!(r6.data[2], r.data[0], "columns left of the image clamp to the edge");
+        assert_eq!(
+            r6.data[2], r.data[0],
+            "columns left of the image clamp to the edge"
+        );
+        // A window well inside reads only its own columns and agrees with the full shift.
+        let part = shifted_window(&mut r.clone(), (30, 50), (5, 9), 6).unwrap();
+        assert_eq!(part.data, r6.crop(30, 5, 20, 4).data);
+        let neg = shifted_window(&mut r.clone(), (0, w), (0, h), -7).unwrap();
+        let edge = shifted_window(&mut r.clone(), (70, 80), (0, h), -7).unwrap();
+        assert_eq!(
+            edge.data,
+            neg.crop(70, 0, 10, h).data,
+            "right edge clamps too"
+        );
+    }
+
+    #[test]
+    fn flipped_windows_mirror_the_view() {
+        let mut p = scene(23, 5, 4);
+        let whole = p.flip_x();
+        let mut f = Flipped(&mut p);
+        assert_eq!(
+            f.window(3, 11, 1, 4).unwrap().data,
+            whole.crop(3, 1, 8, 3).data
+        );
     }
 }

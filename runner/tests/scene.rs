@@ -46,13 +46,20 @@ fn one_line_error(out: &Output, phrase: &str) {
     assert_eq!(out.status.code(), Some(1), "stderr: {stderr}");
     let lines: Vec<&str> = stderr.lines().collect();
     assert_eq!(lines.len(), 1, "{stderr}");
-    assert!(lines[0].starts_with("error: ") && lines[0].contains(phrase), "{stderr} lacks {phrase}");
+    assert!(
+        lines[0].starts_with("error: ") && lines[0].contains(phrase),
+        "{stderr} lacks {phrase}"
+    );
 }
 
 fn no_files_but(dir: &Path, keep: &[&Path]) {
     for e in std::fs::read_dir(dir).unwrap() {
         let p = e.unwrap().path();
-        assert!(keep.contains(&p.as_path()), "{} was left behind", p.display());
+        assert!(
+            keep.contains(&p.as_path()),
+            "{} was left behind",
+            p.display()
+        );
     }
 }
 
@@ -99,9 +106,28 @@ fn tiled_run_equals_whole_run_and_writes_every_output_with_geotags() {
     let p = |n: &str| dir.path().join(n);
     let model = fixture("shift");
     let res = run(&[
-        "--json", "infer", "--model", s(&model), "--left", s(&l), "--right", s(&r),
-        "--out", s(&p("d.tif")), "--score", s(&p("s.tif")), "--right-out", s(&p("rd.tif")),
-        "--lr-mask", s(&p("m.tif")), "--preview", s(&p("v.png")), "--tile", "32", "--margin", "8",
+        "--json",
+        "infer",
+        "--model",
+        s(&model),
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        s(&p("d.tif")),
+        "--score",
+        s(&p("s.tif")),
+        "--right-out",
+        s(&p("rd.tif")),
+        "--lr-mask",
+        s(&p("m.tif")),
+        "--preview",
+        s(&p("v.png")),
+        "--tile",
+        "32",
+        "--margin",
+        "8",
     ]);
     let v: serde_json::Value = serde_json::from_str(&ok(&res)).unwrap();
     // 5 x 4 tiles, each run twice (left and right reference).
@@ -117,9 +143,16 @@ fn tiled_run_equals_whole_run_and_writes_every_output_with_geotags() {
         .zip(intensity(&r))
         .map(|(a, b)| (a - b).abs())
         .collect();
-    assert_eq!(read_disparity(&p("s.tif")).unwrap().data, want, "tiled sigma must be pasted in place");
+    assert_eq!(
+        read_disparity(&p("s.tif")).unwrap().data,
+        want,
+        "tiled sigma must be pasted in place"
+    );
     let rd = read_disparity(&p("rd.tif")).unwrap();
-    assert!(rd.data.iter().all(|&v| v == -2.5), "right disparity has the opposite sign");
+    assert!(
+        rd.data.iter().all(|&v| v == -2.5),
+        "right disparity has the opposite sign"
+    );
     let mask = read_raster(&p("m.tif")).unwrap();
     assert_eq!(mask.bit_depth, 8);
     // x - 2.5 rounds half away from zero, so columns 0, 1 and 2 (-0.5 rounds to -1) look outside
@@ -130,19 +163,48 @@ fn tiled_run_equals_whole_run_and_writes_every_output_with_geotags() {
     }
     let geo = read_raster(&l).unwrap().geo.expect("input has geotags");
     for out in ["d.tif", "s.tif", "rd.tif", "m.tif"] {
-        assert_eq!(read_raster(&p(out)).unwrap().geo.as_ref(), Some(&geo), "{out}");
+        assert_eq!(
+            read_raster(&p(out)).unwrap().geo.as_ref(),
+            Some(&geo),
+            "{out}"
+        );
     }
     let nodata = {
-        let mut dec = tiff::decoder::Decoder::new(std::fs::File::open(p("d.tif")).unwrap()).unwrap();
-        dec.get_tag(tiff::tags::Tag::GdalNodata).unwrap().into_string().unwrap()
+        let mut dec =
+            tiff::decoder::Decoder::new(std::fs::File::open(p("d.tif")).unwrap()).unwrap();
+        dec.get_tag(tiff::tags::Tag::GdalNodata)
+            .unwrap()
+            .into_string()
+            .unwrap()
     };
     assert_eq!(nodata.trim_end_matches('\0'), "-999");
+    for out in ["d.tif", "s.tif", "rd.tif", "m.tif"] {
+        // Tiled outputs whose tiles are the processing tiles.
+        let dec = tiff::decoder::Decoder::new(std::fs::File::open(p(out)).unwrap()).unwrap();
+        assert_eq!(
+            dec.get_chunk_type(),
+            tiff::decoder::ChunkType::Tile,
+            "{out}"
+        );
+        assert_eq!(dec.chunk_dimensions(), (32, 32), "{out}");
+    }
     assert!(image::open(p("v.png")).unwrap().height() > h);
 
     // The same scene as one tile gives identical files' contents.
     let res = run(&[
-        "infer", "--model", s(&model), "--left", s(&l), "--right", s(&r),
-        "--out", s(&p("d0.tif")), "--score", s(&p("s0.tif")), "--tile", "0",
+        "infer",
+        "--model",
+        s(&model),
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        s(&p("d0.tif")),
+        "--score",
+        s(&p("s0.tif")),
+        "--tile",
+        "0",
     ]);
     ok(&res);
     assert_eq!(read_disparity(&p("s0.tif")).unwrap().data, want);
@@ -158,16 +220,43 @@ fn runtime_range_shifts_the_search_and_rejects_wider_ranges() {
     let model = fixture("shift");
     // The fixture searches [-8, 8); [0, 16) has its centre 8 px higher.
     let res = run(&[
-        "--json", "infer", "--model", s(&model), "--left", s(&l), "--right", s(&r), "--out",
-        s(&out), "--min-disp", "0", "--max-disp", "16",
+        "--json",
+        "infer",
+        "--model",
+        s(&model),
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        s(&out),
+        "--min-disp",
+        "0",
+        "--max-disp",
+        "16",
     ]);
     let v: serde_json::Value = serde_json::from_str(&ok(&res)).unwrap();
     assert_eq!(v["shift"], 8);
-    assert!(read_disparity(&out).unwrap().data.iter().all(|&d| d == 10.5));
+    assert!(read_disparity(&out)
+        .unwrap()
+        .data
+        .iter()
+        .all(|&d| d == 10.5));
     std::fs::remove_file(&out).unwrap();
     let res = run(&[
-        "infer", "--model", s(&model), "--left", s(&l), "--right", s(&r), "--out", s(&out),
-        "--min-disp", "-20", "--max-disp", "20",
+        "infer",
+        "--model",
+        s(&model),
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        s(&out),
+        "--min-disp",
+        "-20",
+        "--max-disp",
+        "20",
     ]);
     one_line_error(&res, "the model searches at most 16 px");
     no_files_but(dir.path(), &[&l, &r]);
@@ -189,8 +278,17 @@ fn streamed_input_with_nan_names_count_and_place_and_leaves_nothing() {
     write_rgb16(&r, w as u32, h as u32, 3, false);
     let out = dir.path().join("d.tif");
     let res = run(&[
-        "infer", "--model", s(&fixture("shift")), "--left", s(&l), "--right", s(&r), "--out",
-        s(&out), "--tile", "8",
+        "infer",
+        "--model",
+        s(&fixture("shift")),
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        s(&out),
+        "--tile",
+        "8",
     ]);
     one_line_error(&res, "3 non-finite pixel value(s), first at (x=7, y=33)");
     no_files_but(dir.path(), &[&l, &r]);
@@ -204,14 +302,32 @@ fn unwritable_secondary_output_fails_before_any_file_is_made() {
     write_rgb16(&r, 40, 30, 2, false);
     let out = dir.path().join("d.tif");
     let res = run(&[
-        "infer", "--model", s(&fixture("shift")), "--left", s(&l), "--right", s(&r), "--out",
-        s(&out), "--lr-mask", "/nonexistent-dir/m.tif",
+        "infer",
+        "--model",
+        s(&fixture("shift")),
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        s(&out),
+        "--lr-mask",
+        "/nonexistent-dir/m.tif",
     ]);
     one_line_error(&res, "--lr-mask /nonexistent-dir/m.tif: output folder");
     no_files_but(dir.path(), &[&l, &r]);
     let res = run(&[
-        "infer", "--model", s(&fixture("shift")), "--left", s(&l), "--right", s(&r), "--out",
-        s(&out), "--score", s(&out),
+        "infer",
+        "--model",
+        s(&fixture("shift")),
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        s(&out),
+        "--score",
+        s(&out),
     ]);
     one_line_error(&res, "name the same file");
 }
@@ -228,7 +344,14 @@ fn unsupported_sample_type_is_one_line() {
     write_rgb16(&r, 8, 8, 1, false);
     let out = dir.path().join("d.tif");
     let res = run(&[
-        "infer", "--model", s(&fixture("shift")), "--left", s(&l), "--right", s(&r), "--out",
+        "infer",
+        "--model",
+        s(&fixture("shift")),
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
         s(&out),
     ]);
     one_line_error(&res, "32-bit unsigned integer samples");
@@ -244,10 +367,24 @@ fn eval_report_has_score_quality_per_image_and_pooled() {
     }
     let (w, h) = (16usize, 12usize);
     for name in ["a", "b"] {
-        write_rgb16(&data.join("left").join(format!("{name}.tif")), w as u32, h as u32, 1, false);
-        write_rgb16(&data.join("right").join(format!("{name}.tif")), w as u32, h as u32, 9, false);
+        write_rgb16(
+            &data.join("left").join(format!("{name}.tif")),
+            w as u32,
+            h as u32,
+            1,
+            false,
+        );
+        write_rgb16(
+            &data.join("right").join(format!("{name}.tif")),
+            w as u32,
+            h as u32,
+            9,
+            false,
+        );
         // Ground truth 2.5 on the left half (error 0), 6.0 on the right half (error 3.5).
-        let gt: Vec<f32> = (0..w * h).map(|i| if i % w < w / 2 { 2.5 } else { 6.0 }).collect();
+        let gt: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < w / 2 { 2.5 } else { 6.0 })
+            .collect();
         cbem::data::raster::write_disparity_tiff(
             &data.join("disp").join(format!("{name}.tif")),
             &cbem::data::raster::Plane::new(w, h, gt),
@@ -257,19 +394,32 @@ fn eval_report_has_score_quality_per_image_and_pooled() {
     }
     let report = dir.path().join("report.json");
     let res = run(&[
-        "eval", "--model", s(&fixture("shift")), "--data", s(&data), "--format", "folder",
-        "--report", s(&report),
+        "eval",
+        "--model",
+        s(&fixture("shift")),
+        "--data",
+        s(&data),
+        "--format",
+        "folder",
+        "--report",
+        s(&report),
     ]);
     ok(&res);
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
     assert_eq!(v["metrics"]["per_image"].as_array().unwrap().len(), 2);
-    assert!((v["metrics"]["pooled"]["epe"].as_f64().unwrap() - 1.75).abs() < 1e-9, "{v}");
+    assert!(
+        (v["metrics"]["pooled"]["epe"].as_f64().unwrap() - 1.75).abs() < 1e-9,
+        "{v}"
+    );
     let pooled = &v["score"]["pooled"];
     let auc = pooled["auroc"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&auc), "{pooled}");
     let curve = pooled["sparsification"].as_array().unwrap();
     assert_eq!(curve.len(), 10);
-    assert!((curve[9][1].as_f64().unwrap() - 1.75).abs() < 1e-9, "k = 100 % is the EPE");
+    assert!(
+        (curve[9][1].as_f64().unwrap() - 1.75).abs() < 1e-9,
+        "k = 100 % is the EPE"
+    );
     assert_eq!(v["score"]["per_image"][1]["name"], "b");
 }

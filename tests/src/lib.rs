@@ -65,3 +65,59 @@ pub fn abs_diff(a: &[f32], b: &[f32]) -> (f32, f32) {
     }
     (max, (sum / a.len().max(1) as f64) as f32)
 }
+
+/// Runs an ONNX model (protobuf bytes) in onnxruntime on named f32 tensors and returns the
+/// named outputs flattened, so that single layers can be compared with their candle forward.
+pub fn run_onnx(
+    env: &ort::environment::Environment,
+    bytes: &[u8],
+    inputs: &[(&str, &candle_core::Tensor)],
+    outputs: &[&str],
+) -> anyhow::Result<Vec<Vec<f32>>> {
+    use ort::session::Session;
+    use ort::value::TensorRef;
+    let mut session = Session::builder(env)
+        .map_err(|e| anyhow::anyhow!("{e}"))?
+        .commit_from_memory(bytes)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let data: Vec<(String, Vec<usize>, Vec<f32>)> = inputs
+        .iter()
+        .map(|(n, t)| {
+            Ok((
+                n.to_string(),
+                t.dims().to_vec(),
+                t.flatten_all()?.to_vec1::<f32>()?,
+            ))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let mut feed = Vec::new();
+    for (n, shape, v) in &data {
+        let t = TensorRef::from_array_view((shape.clone(), v.as_slice()))
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        feed.push((n.clone(), ort::session::SessionInputValue::from(t)));
+    }
+    let out = session.run(feed).map_err(|e| anyhow::anyhow!("{e}"))?;
+    outputs
+        .iter()
+        .map(|name| {
+            let v = out
+                .get(*name)
+                .ok_or_else(|| anyhow::anyhow!("no output {name}"))?;
+            let arr = v
+                .try_extract_array::<f32>()
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            Ok(arr.iter().copied().collect())
+        })
+        .collect()
+}
+
+/// The process's onnxruntime environment, created on first use: onnxruntime allows one per
+/// process, and the tests of one file run in one process.
+pub fn ort_env() -> &'static ort::environment::Environment {
+    static ENV: std::sync::OnceLock<ort::environment::Environment> = std::sync::OnceLock::new();
+    ENV.get_or_init(|| {
+        let lib = cbem_runner::ortlib::locate(None)
+            .unwrap_or_else(|e| panic!("{e} (run scripts/setup-ort.sh first)"));
+        cbem_runner::ortlib::init(&lib).expect("onnxruntime init")
+    })
+}

@@ -14,12 +14,6 @@ use cbem_tests::{abs_diff, textured_pair, write_untrained_run};
 
 const DISP_TOL: f32 = 1e-4;
 
-fn ort_env() -> ort::environment::Environment {
-    let lib = cbem_runner::ortlib::locate(None)
-        .unwrap_or_else(|e| panic!("{e} (run scripts/setup-ort.sh first)"));
-    cbem_runner::ortlib::init(&lib).expect("onnxruntime init")
-}
-
 fn candle_forward(
     model: &CoreModel,
     l: &cbem::data::raster::Plane,
@@ -46,8 +40,8 @@ fn exported_core_matches_candle_on_two_sizes() {
     write_untrained_run(&run, "tiny", 11).unwrap();
     cbem::exporter::export_run(&run, &out, "tiny").unwrap();
     let (_, _, model) = load_run(&run).unwrap();
-    let env = ort_env();
-    let mut engine = Engine::load(&env, &out, 2).unwrap();
+    let env = cbem_tests::ort_env();
+    let mut engine = Engine::load(env, &out, 2).unwrap();
     // one size a multiple of 32, one that needs internal padding (dynamic H and W)
     for (w, h, shift) in [(96usize, 64usize, 5.0f32), (77, 45, -6.0)] {
         let (l, r) = textured_pair(w, h, shift);

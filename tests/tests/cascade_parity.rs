@@ -1,0 +1,175 @@
+//! The cascade's new layers and the whole three-stage graph: candle versus onnxruntime.
+//!
+//! Single layers must agree to 1e-5 (absolute): each is a handful of f32 operations whose only
+//! difference between the backends is summation order (~1e-7 relative on values of order 1-10).
+//! The whole cascade gets the stage-1 tolerance of `parity.rs`, 1e-4 px: the refinement stages
+//! feed the previous estimate into the hypotheses, which the warping and a softmax amplify, but
+//! every op along the way is continuous (the floor of the linear warp included), so differences
+//! stay at the 1e-5 level while a wrong index, sign or padding shows up as >= 1e-2 px.
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use cbem::config::{ModelConfig, RefineConfig};
+use cbem::model::{Hourglass, RefineAggregation};
+use cbem::ops;
+use cbem::train::{load_run, plane_tensor, seeded_init, tensor_plane};
+use cbem_export::{Dim, GraphBuilder};
+use cbem_runner::model::Engine;
+use cbem_tests::{abs_diff, run_onnx, textured_pair, write_untrained_run};
+
+const LAYER_TOL: f32 = 1e-5;
+const CASCADE_TOL: f32 = 1e-4;
+
+fn dims_of(t: &Tensor) -> Vec<Dim> {
+    t.dims().iter().map(|&d| Dim::Fixed(d as i64)).collect()
+}
+
+fn flat(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+/// Builds a graph with `ins` as inputs, lets `body` emit the layer, runs it and compares.
+fn check_layer(
+    env: &ort::environment::Environment,
+    what: &str,
+    ins: &[(&str, &Tensor)],
+    want: &Tensor,
+    body: impl FnOnce(&mut GraphBuilder, &[String]) -> String,
+) {
+    let mut g = GraphBuilder::new(what);
+    let names: Vec<String> = ins.iter().map(|(n, t)| g.input(n, &dims_of(t))).collect();
+    let y = body(&mut g, &names);
+    g.output(&y, "y", &dims_of(want));
+    let bytes = cbem_export::encode(&g.finish("test"));
+    let got = run_onnx(env, &bytes, ins, &["y"]).unwrap().remove(0);
+    let w = flat(want);
+    let (max, mean) = abs_diff(&w, &got);
+    let scale = w.iter().fold(0f32, |a, v| a.max(v.abs()));
+    eprintln!("{what}: max {max:.2e} mean {mean:.2e} (values up to {scale:.2})");
+    assert!(scale > 1e-3, "{what}: trivial output");
+    assert!(max <= LAYER_TOL, "{what}: max abs diff {max}");
+}
+
+#[test]
+fn new_layers_match_onnxruntime() {
+    let env = cbem_tests::ort_env();
+    let dev = Device::Cpu;
+    // feature warp: hypotheses spanning well outside the image on both sides
+    let f = Tensor::randn(0f32, 1., (2, 5, 6, 13), &dev).unwrap();
+    let d = Tensor::rand(-4f32, 17., (2, 4, 6, 13), &dev).unwrap();
+    let want = ops::warp_features(&f, &d).unwrap();
+    check_layer(
+        &env,
+        "warp_features",
+        &[("f", &f), ("d", &d)],
+        &want,
+        |g, n| ops::emit_warp_features(g, &n[0], &n[1], 5, 4),
+    );
+
+    // hypotheses: s and eps away from 0, a small lim so that widening, shift and clamp all act
+    let dp = Tensor::rand(-5f32, 5., (2, 1, 4, 6), &dev).unwrap();
+    let sp = Tensor::rand(0.01f32, 3., (2, 1, 4, 6), &dev).unwrap();
+    let s = Tensor::new(&[0.3f32], &dev).unwrap();
+    let eps = Tensor::new(&[-0.2f32], &dev).unwrap();
+    let want = ops::refine_hypotheses(&dp, &sp, &s, &eps, 6, 8.0).unwrap();
+    check_layer(
+        &env,
+        "refine_hypotheses",
+        &[("d", &dp), ("sigma", &sp), ("s", &s), ("eps", &eps)],
+        &want,
+        |g, n| ops::emit_refine_hypotheses(g, &n[0], &n[1], &n[2], &n[3], 6, 8.0),
+    );
+
+    // soft-argmin over per-pixel hypotheses
+    let cost = Tensor::randn(0f32, 3., (2, 6, 5, 7), &dev).unwrap();
+    let hy = Tensor::rand(-10f32, 10., (2, 6, 5, 7), &dev).unwrap();
+    let (wd, ws) = ops::soft_argmin_pixel(&cost, &hy).unwrap();
+    let both = Tensor::cat(&[&wd, &ws], 1).unwrap();
+    check_layer(
+        &env,
+        "soft_argmin_pixel",
+        &[("c", &cost), ("h", &hy)],
+        &both,
+        |g, n| {
+            let (a, b) = ops::emit_soft_argmin_pixel(g, &n[0], &n[1]);
+            g.concat(&[&a, &b], 1)
+        },
+    );
+
+    // group correlation over hypotheses
+    let l = Tensor::randn(0f32, 1., (1, 8, 1, 4, 6), &dev).unwrap();
+    let r = Tensor::randn(0f32, 1., (1, 8, 5, 4, 6), &dev).unwrap();
+    let want = ops::group_corr5(&l, &r, 4).unwrap();
+    check_layer(
+        &env,
+        "group_corr5",
+        &[("l", &l), ("r", &r)],
+        &want,
+        |g, n| ops::emit_group_corr5(g, &n[0], &n[1], 8, 4),
+    );
+
+    // hourglass (stride-2 conv3d, transposed conv3d, skips)
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    let hg = Hourglass::new(vb.pp("hg"), 4).unwrap();
+    seeded_init(&vm, 3).unwrap();
+    let x = Tensor::randn(0f32, 1., (1, 4, 8, 8, 12), &dev).unwrap();
+    let want = hg.forward(&x).unwrap();
+    check_layer(&env, "hourglass", &[("x", &x)], &want, |g, n| {
+        hg.emit(g, &n[0]).unwrap()
+    });
+
+    // refinement aggregation with D = 6 (padded to 8 around the hourglass)
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    let rc = RefineConfig {
+        hypotheses: 6,
+        gwc_channels: 8,
+        groups: 4,
+        concat_channels: 2,
+        agg_channels: 4,
+        hourglasses: 1,
+    };
+    let agg = RefineAggregation::new(vb.pp("agg2"), 9, &rc).unwrap();
+    seeded_init(&vm, 4).unwrap();
+    let v = Tensor::randn(0f32, 1., (1, 9, 6, 8, 12), &dev).unwrap();
+    let want = agg.forward(&v).unwrap();
+    check_layer(&env, "refine_aggregation", &[("v", &v)], &want, |g, n| {
+        agg.emit(g, &n[0], 6).unwrap()
+    });
+}
+
+#[test]
+fn exported_cascade_matches_candle_on_two_sizes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let out = tmp.path().join("model");
+    write_untrained_run(&run, "tiny3", 12).unwrap();
+    cbem::exporter::export_run(&run, &out, "tiny3").unwrap();
+    let (rc, _, model) = load_run(&run).unwrap();
+    assert_eq!(rc.model, ModelConfig::preset("tiny3").unwrap());
+    let env = cbem_tests::ort_env();
+    let mut engine = Engine::load(env, &out, 2).unwrap();
+    let dev = Device::Cpu;
+    for (w, h, shift) in [(96usize, 64usize, 5.0f32), (77, 45, -6.0)] {
+        let (l, r) = textured_pair(w, h, shift);
+        let o = model
+            .forward(
+                &plane_tensor(&l, &dev).unwrap(),
+                &plane_tensor(&r, &dev).unwrap(),
+            )
+            .unwrap();
+        let cd = tensor_plane(&o.disp).unwrap().data;
+        let cs = tensor_plane(&o.sigma).unwrap().data;
+        let (od, os) = engine.run(&l, &r).unwrap();
+        assert_eq!((od.width, od.height), (w, h));
+        let (dmax, dmean) = abs_diff(&cd, &od.data);
+        let (smax, smean) = abs_diff(&cs, &os.data);
+        eprintln!("cascade {w}x{h}: disparity max {dmax:.2e} mean {dmean:.2e}; sigma max {smax:.2e} mean {smean:.2e}");
+        assert!(
+            dmax <= CASCADE_TOL,
+            "{w}x{h}: disparity max abs diff {dmax}"
+        );
+        assert!(smax <= CASCADE_TOL, "{w}x{h}: sigma max abs diff {smax}");
+    }
+}
