@@ -59,7 +59,7 @@ fn new_layers_match_onnxruntime() {
     let d = Tensor::rand(-4f32, 17., (2, 4, 6, 13), &dev).unwrap();
     let want = ops::warp_features(&f, &d).unwrap();
     check_layer(
-        &env,
+        env,
         "warp_features",
         &[("f", &f), ("d", &d)],
         &want,
@@ -73,7 +73,7 @@ fn new_layers_match_onnxruntime() {
     let eps = Tensor::new(&[-0.2f32], &dev).unwrap();
     let want = ops::refine_hypotheses(&dp, &sp, &s, &eps, 6, 8.0).unwrap();
     check_layer(
-        &env,
+        env,
         "refine_hypotheses",
         &[("d", &dp), ("sigma", &sp), ("s", &s), ("eps", &eps)],
         &want,
@@ -86,7 +86,7 @@ fn new_layers_match_onnxruntime() {
     let (wd, ws) = ops::soft_argmin_pixel(&cost, &hy).unwrap();
     let both = Tensor::cat(&[&wd, &ws], 1).unwrap();
     check_layer(
-        &env,
+        env,
         "soft_argmin_pixel",
         &[("c", &cost), ("h", &hy)],
         &both,
@@ -101,7 +101,7 @@ fn new_layers_match_onnxruntime() {
     let r = Tensor::randn(0f32, 1., (1, 8, 5, 4, 6), &dev).unwrap();
     let want = ops::group_corr5(&l, &r, 4).unwrap();
     check_layer(
-        &env,
+        env,
         "group_corr5",
         &[("l", &l), ("r", &r)],
         &want,
@@ -115,7 +115,7 @@ fn new_layers_match_onnxruntime() {
     seeded_init(&vm, 3).unwrap();
     let x = Tensor::randn(0f32, 1., (1, 4, 8, 8, 12), &dev).unwrap();
     let want = hg.forward(&x).unwrap();
-    check_layer(&env, "hourglass", &[("x", &x)], &want, |g, n| {
+    check_layer(env, "hourglass", &[("x", &x)], &want, |g, n| {
         hg.emit(g, &n[0]).unwrap()
     });
 
@@ -134,7 +134,7 @@ fn new_layers_match_onnxruntime() {
     seeded_init(&vm, 4).unwrap();
     let v = Tensor::randn(0f32, 1., (1, 9, 6, 8, 12), &dev).unwrap();
     let want = agg.forward(&v).unwrap();
-    check_layer(&env, "refine_aggregation", &[("v", &v)], &want, |g, n| {
+    check_layer(env, "refine_aggregation", &[("v", &v)], &want, |g, n| {
         agg.emit(g, &n[0], 6).unwrap()
     });
 }
