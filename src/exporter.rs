@@ -11,7 +11,8 @@ use std::path::Path;
 /// How the runner must prepare each view; the network standardises per image itself.
 pub const INPUT_DESCRIPTION: &str = "one intensity band in [0,1]: mean of the first three bands \
 (or the single band) divided by the bit depth's full scale; per-image standardisation happens \
-inside the graph";
+inside the graph (optional inputs `left_stats`/`right_stats` = [[mean, std, 1]] replace the image's own \
+(mean, std) with whole-scene values, for tiling)";
 
 /// Exports the run at `run` into the model folder `out` (created if needed).
 pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {

@@ -8,6 +8,10 @@ use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use cbem_export::{Attr, Dim, GraphBuilder};
 
+/// Names of the core graph's optional standardisation inputs ([1, 3] = mean, std, w) for the
+/// left and the right view; see [`CoreModel::to_onnx`].
+pub const STATS_INPUTS: [&str; 2] = ["left_stats", "right_stats"];
+
 /// Shared feature extractor (a small UNet): encoder to 1/16, decoder back to 1/8, and for the
 /// cascade on to 1/4 and 1/2, with group-correlation and concatenation heads at each stage's
 /// resolution.
@@ -561,12 +565,27 @@ impl CoreModel {
         Tensor::new(h.as_slice(), dev)
     }
 
-    /// Runs the model on intensity images [B, 1, H, W] in [0, 1] of any size.
+    /// Runs the model on intensity images [B, 1, H, W] in [0, 1] of any size, each view
+    /// standardised by its own mean and std.
     pub fn forward(&self, left: &Tensor, right: &Tensor) -> Result<CoreOutput> {
+        self.forward_with_stats(left, right, None, None)
+    }
+
+    /// [`CoreModel::forward`] with optional (mean, std) per view replacing the image's own in the
+    /// input standardisation: the candle counterpart of the graph inputs `left_stats` and
+    /// `right_stats` set to (mean, std, 1). Tiled inference passes whole-scene values so that a
+    /// tile is normalised as the whole scene would be.
+    pub fn forward_with_stats(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        left_stats: Option<(f32, f32)>,
+        right_stats: Option<(f32, f32)>,
+    ) -> Result<CoreOutput> {
         let (_, _, h, w) = left.dims4()?;
         let m = ModelConfig::SIZE_MULTIPLE;
-        let l = ops::pad_to_multiple(&ops::standardize(left)?, m)?;
-        let r = ops::pad_to_multiple(&ops::standardize(right)?, m)?;
+        let l = ops::pad_to_multiple(&ops::standardize_with(left, left_stats)?, m)?;
+        let r = ops::pad_to_multiple(&ops::standardize_with(right, right_stats)?, m)?;
         let fl = self.feat.forward_levels(&l)?;
         let fr = self.feat.forward_levels(&r)?;
         let (cl, fl0) = (&fl[0].1, &fl[0].0);
@@ -610,16 +629,25 @@ impl CoreModel {
 
     /// Emits the whole model as one ONNX graph with inputs `left`, `right` ([N, 1, H, W], any H
     /// and W) and outputs `disparity`, `sigma` ([N, 1, H, W]).
+    ///
+    /// Two optional inputs `left_stats`, `right_stats` ([1, 3] = mean, std, w) override the
+    /// standardisation statistics of each view (see [`ops::emit_standardize_with`]). They are
+    /// also initializers holding (0, 1, 0), the default when a caller does not feed them, which
+    /// keeps the per-image behaviour and the two-input contract of older runners.
     pub fn to_onnx(&self) -> cbem_export::Result<cbem_export::candle_onnx::onnx::ModelProto> {
         let mut g = GraphBuilder::new("cbem-core");
         let dims: Vec<Dim> = vec!["N".into(), 1.into(), "H".into(), "W".into()];
         let left = g.input("left", &dims);
         let right = g.input("right", &dims);
+        let no_stats = Tensor::new(&[[0f32, 1., 0.]], &Device::Cpu)?;
+        let stats_dims: Vec<Dim> = vec![1.into(), 3.into()];
+        let left_stats = g.input_with_default(STATS_INPUTS[0], &stats_dims, &no_stats)?;
+        let right_stats = g.input_with_default(STATS_INPUTS[1], &stats_dims, &no_stats)?;
         let m = ModelConfig::SIZE_MULTIPLE;
         g.push_scope("prep");
-        let sl = ops::emit_standardize(&mut g, &left);
+        let sl = ops::emit_standardize_with(&mut g, &left, &left_stats);
         let l = ops::emit_pad_to_multiple(&mut g, &sl, m);
-        let sr = ops::emit_standardize(&mut g, &right);
+        let sr = ops::emit_standardize_with(&mut g, &right, &right_stats);
         let r = ops::emit_pad_to_multiple(&mut g, &sr, m);
         g.pop_scope();
         g.push_scope("feat");

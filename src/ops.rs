@@ -97,6 +97,23 @@ pub fn standardize(x: &Tensor) -> Result<Tensor> {
     xc.broadcast_div(&(var.sqrt()? + 1e-3)?)
 }
 
+/// [`standardize`] with an optional override of the statistics: `Some((mean, std))` gives
+/// (x - mean) / (std + 1e-3) with the caller's values instead of the image's own. A tiled
+/// runner passes whole-scene statistics so that every tile is normalised alike.
+pub fn standardize_with(x: &Tensor, stats: Option<(f32, f32)>) -> Result<Tensor> {
+    let Some((mean, std)) = stats else {
+        return standardize(x);
+    };
+    let one = |v: f32| {
+        Tensor::new(&[v], x.device())?
+            .to_dtype(x.dtype())?
+            .reshape((1, 1, 1, 1))
+    };
+    // std + 1e-3 rounded in f32 as the graph's Add does it, for parity with onnxruntime.
+    x.broadcast_sub(&one(mean)?)?
+        .broadcast_div(&one(std + 1e-3)?)
+}
+
 /// ONNX emission of [`standardize`].
 pub fn emit_standardize(g: &mut GraphBuilder, x: &str) -> String {
     let mean = g.reduce_mean(x, &[2, 3]);
@@ -105,6 +122,40 @@ pub fn emit_standardize(g: &mut GraphBuilder, x: &str) -> String {
     let var = g.reduce_mean(&sq, &[2, 3]);
     let sd = g.node("Sqrt", &[&var], vec![]);
     let sd = g.add_scalar(&sd, 1e-3);
+    g.div(&xc, &sd)
+}
+
+/// ONNX emission of [`standardize_with`] driven by a graph value `stats` of shape [1, 3] holding
+/// (mean, std, w): the statistics used are w * given + (1 - w) * the image's own, then
+/// (x - mean_used) / (std_used + 1e-3).
+///
+/// The blend is written as w * a + (1 - w) * b rather than b + w * (a - b) because it is exact at
+/// both ends: with w = 0 every intermediate equals [`emit_standardize`]'s (0 * a = 0, 1 * b = b,
+/// 0 + b = b), so the default graph computes bit for bit what the stats-free graph did, and with
+/// w = 1 the caller's values are used unrounded, as [`standardize_with`] does.
+pub fn emit_standardize_with(g: &mut GraphBuilder, x: &str, stats: &str) -> String {
+    let mean_img = g.reduce_mean(x, &[2, 3]);
+    let d = g.sub(x, &mean_img);
+    let sq = g.mul(&d, &d);
+    let var = g.reduce_mean(&sq, &[2, 3]);
+    let std_img = g.node("Sqrt", &[&var], vec![]);
+    // [1, 3] -> [1, 3, 1, 1], then one [1, 1, 1, 1] value per statistic, broadcasting over N, C.
+    let shape = g.const_i64(&[1, 3, 1, 1]);
+    let st = g.node("Reshape", &[stats, &shape], vec![]);
+    let mean = g.slice(&st, &[0], &[1], &[1]);
+    let std = g.slice(&st, &[1], &[2], &[1]);
+    let w = g.slice(&st, &[2], &[3], &[1]);
+    let one = g.scalar_f32(1.0);
+    let keep = g.sub(&one, &w);
+    let blend = |g: &mut GraphBuilder, given: &str, own: &str| {
+        let a = g.mul(&w, given);
+        let b = g.mul(&keep, own);
+        g.add(&a, &b)
+    };
+    let mean_used = blend(g, &mean, &mean_img);
+    let std_used = blend(g, &std, &std_img);
+    let xc = g.sub(x, &mean_used);
+    let sd = g.add_scalar(&std_used, 1e-3);
     g.div(&xc, &sd)
 }
 
@@ -614,6 +665,71 @@ pub fn emit_crop_like(g: &mut GraphBuilder, x: &str, like: &str) -> String {
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
+
+    /// Evaluates `emit_standardize` and `emit_standardize_with` side by side (candle-onnx) with
+    /// the stats input left at its default or, as an initializer, set to `stats`.
+    fn eval_standardize_graphs(x: &Tensor, stats: [f32; 3]) -> (Vec<f32>, Vec<f32>) {
+        let mut g = GraphBuilder::new("t");
+        let dims: Vec<cbem_export::Dim> = vec![1.into(), 1.into(), "H".into(), "W".into()];
+        let xi = g.input("x", &dims);
+        let st = Tensor::new(&[stats], x.device()).unwrap();
+        let si = g
+            .input_with_default("stats", &[1.into(), 3.into()], &st)
+            .unwrap();
+        let old = emit_standardize(&mut g, &xi);
+        let new = emit_standardize_with(&mut g, &xi, &si);
+        g.output(&old, "old", &dims);
+        g.output(&new, "new", &dims);
+        let model = g.finish("test");
+        let inputs = std::collections::HashMap::from([("x".to_string(), x.clone())]);
+        let out = cbem_export::candle_onnx::simple_eval(&model, inputs).unwrap();
+        let v = |n: &str| out[n].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        (v("old"), v("new"))
+    }
+
+    #[test]
+    fn standardize_with_default_stats_is_bit_identical_to_per_image() {
+        let dev = Device::Cpu;
+        let x = Tensor::rand(0.2f32, 0.5, (1, 1, 19, 23), &dev).unwrap();
+        let (old, new) = eval_standardize_graphs(&x, [0.0, 1.0, 0.0]);
+        assert_eq!(old, new);
+        let c: Vec<f32> = standardize_with(&x, None)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let worst = c
+            .iter()
+            .zip(&old)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-5, "candle vs graph {worst}");
+    }
+
+    #[test]
+    fn standardize_with_given_stats_uses_them() {
+        let dev = Device::Cpu;
+        let x = Tensor::rand(0f32, 1., (1, 1, 8, 9), &dev).unwrap();
+        let (_, new) = eval_standardize_graphs(&x, [0.25, 0.5, 1.0]);
+        let want: Vec<f32> = x
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .map(|v| (v - 0.25) / (0.5f32 + 1e-3))
+            .collect();
+        let c: Vec<f32> = standardize_with(&x, Some((0.25, 0.5)))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for ((g, w), c) in new.iter().zip(&want).zip(&c) {
+            assert!((g - w).abs() < 1e-6 && (c - w).abs() < 1e-6, "{g} {c} {w}");
+        }
+    }
 
     fn naive_conv3d(
         x: &[f32],

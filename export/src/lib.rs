@@ -148,6 +148,44 @@ impl GraphBuilder {
         name.to_string()
     }
 
+    /// Declares a float32 graph input that the caller may omit: `default` is stored as an
+    /// initializer under the same name, which ONNX (IR >= 4) treats as the input's default value
+    /// and onnxruntime lets a caller override by feeding the input. This is how an input is added
+    /// to an existing graph contract without breaking callers that do not know it.
+    pub fn input_with_default(
+        &mut self,
+        name: &str,
+        dims: &[Dim],
+        default: &Tensor,
+    ) -> Result<String> {
+        if self.init_names.contains(name) || self.inputs.iter().any(|i| i.name == name) {
+            return Err(Error::Graph(format!("{name:?} is already defined")));
+        }
+        let want: Vec<Option<i64>> = dims
+            .iter()
+            .map(|d| match d {
+                Dim::Fixed(v) => Some(*v),
+                Dim::Param(_) => None,
+            })
+            .collect();
+        let got = default.dims();
+        // A default whose shape contradicts the declared input would be rejected by runtimes
+        // only at load time, far from the cause.
+        if got.len() != want.len()
+            || got
+                .iter()
+                .zip(&want)
+                .any(|(&g, w)| w.is_some_and(|w| w != g as i64))
+        {
+            return Err(Error::Graph(format!(
+                "default of {name:?} has shape {got:?}, the input is declared {want:?}"
+            )));
+        }
+        self.weight_tensor(name, default)?;
+        self.inputs.push(value_info(name, DataType::Float, dims));
+        Ok(name.to_string())
+    }
+
     /// Declares a float32 graph output; `value` is renamed to `name` through an Identity node.
     pub fn output(&mut self, value: &str, name: &str, dims: &[Dim]) {
         self.node_to("Identity", &[value], name, vec![]);
@@ -375,6 +413,47 @@ mod tests {
         let out = candle_onnx::simple_eval(&back, inputs).unwrap();
         let y: Vec<Vec<f32>> = out["y"].to_vec2().unwrap();
         assert_eq!(y, vec![vec![2.0, 3.0, 7.0]]);
+    }
+
+    #[test]
+    fn an_input_with_a_default_can_be_omitted() {
+        let mut g = GraphBuilder::new("t");
+        let x = g.input("x", &[1.into(), 3.into()]);
+        let d = Tensor::new(&[[10f32, 20., 30.]], &Device::Cpu).unwrap();
+        let b = g
+            .input_with_default("b", &[1.into(), 3.into()], &d)
+            .unwrap();
+        let y = g.add(&x, &b);
+        g.output(&y, "y", &[1.into(), 3.into()]);
+        let model = g.finish("test");
+        let graph = model.graph.as_ref().unwrap();
+        assert!(graph.input.iter().any(|i| i.name == "b"));
+        assert!(graph.initializer.iter().any(|i| i.name == "b"));
+        let mut inputs = std::collections::HashMap::new();
+        inputs.insert(
+            "x".to_string(),
+            Tensor::new(&[[1f32, 1., 2.]], &Device::Cpu).unwrap(),
+        );
+        // candle-onnx always uses the initializer (it cannot override); onnxruntime's override
+        // is covered by the workspace tests.
+        let out = candle_onnx::simple_eval(&model, inputs).unwrap();
+        let y: Vec<Vec<f32>> = out["y"].to_vec2().unwrap();
+        assert_eq!(y, vec![vec![11.0, 21.0, 32.0]]);
+    }
+
+    #[test]
+    fn a_default_of_the_wrong_shape_is_refused() {
+        let mut g = GraphBuilder::new("t");
+        let d = Tensor::zeros((1, 2), DType::F32, &Device::Cpu).unwrap();
+        assert!(g
+            .input_with_default("b", &[1.into(), 3.into()], &d)
+            .is_err());
+        let d = Tensor::zeros((1, 3), DType::F32, &Device::Cpu).unwrap();
+        g.input_with_default("b", &[1.into(), 3.into()], &d)
+            .unwrap();
+        assert!(g
+            .input_with_default("b", &[1.into(), 3.into()], &d)
+            .is_err());
     }
 
     #[test]

@@ -108,6 +108,11 @@ pub struct InferArgs {
     /// Context margin around every tile in pixels (default: twice the measured receptive field).
     #[arg(long, value_name = "PX", default_value_t = scene::DEFAULT_MARGIN)]
     pub margin: usize,
+    /// Standardise every tile by the whole scene's mean and std (as a whole-image run would)
+    /// instead of its own: auto does it when the scene is more than one tile and the model's
+    /// graph has the `left_stats`/`right_stats` inputs (older graphs are run as before).
+    #[arg(long, value_enum, default_value_t = scene::SceneStats::Auto)]
+    pub scene_stats: scene::SceneStats,
 }
 
 /// Arguments of `cbem-run eval`.
@@ -229,6 +234,7 @@ pub fn infer(
         range: (a.min_disp, a.max_disp),
         tile: a.tile,
         margin: a.margin,
+        scene_stats: a.scene_stats,
         progress,
     };
     scene::infer(&job, ort_lib, threads)

@@ -16,6 +16,19 @@ pub const PROJECT_ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
 pub const INPUTS: [&str; 2] = ["left", "right"];
 /// Names of the core graph's outputs.
 pub const OUTPUTS: [&str; 2] = ["disparity", "sigma"];
+/// Names of the core graph's optional standardisation inputs, f32 [1, 3] = (mean, std, w) for the
+/// left and the right view. Graphs exported since their introduction hold them as overridable
+/// initializers defaulting to (0, 1, 0) (per-image statistics); older graphs lack them.
+pub const STATS_INPUTS: [&str; 2] = ["left_stats", "right_stats"];
+
+/// Whole-view intensity statistics that replace a view's own in the graph's standardisation.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ViewStats {
+    /// Mean intensity.
+    pub mean: f32,
+    /// Standard deviation (population, like the graph's).
+    pub std: f32,
+}
 
 /// The model folder used when `--model` is not given: `models/default` if present, else
 /// `models/tiny`, each looked up under the project root and then next to the executable.
@@ -47,6 +60,7 @@ pub struct Engine {
     dir: PathBuf,
     manifest: Manifest,
     session: Session,
+    has_stats: bool,
 }
 
 impl Engine {
@@ -90,10 +104,29 @@ impl Engine {
                     e,
                 )
             })?;
+        // onnxruntime lists an initializer that is also a graph input among the overridable
+        // initializers, not the inputs; both places are looked at so that either listing works.
+        let stats_types: Vec<(String, ValueType)> = session
+            .inputs()
+            .iter()
+            .map(|o| (o.name().to_string(), o.dtype().clone()))
+            .chain(
+                session
+                    .overridable_initializers()
+                    .iter()
+                    .map(|o| (o.name().to_string(), o.dtype().clone())),
+            )
+            .filter(|(n, _)| STATS_INPUTS.contains(&n.as_str()))
+            .collect();
+        let has_stats = check_stats(dir, &stats_types)?;
         check_outlets(
             dir,
             "input",
-            session.inputs().iter().map(|o| (o.name(), o.dtype())),
+            session
+                .inputs()
+                .iter()
+                .filter(|o| !STATS_INPUTS.contains(&o.name()))
+                .map(|o| (o.name(), o.dtype())),
             &INPUTS,
         )?;
         check_outlets(
@@ -106,7 +139,14 @@ impl Engine {
             dir: dir.to_path_buf(),
             manifest,
             session,
+            has_stats,
         })
+    }
+
+    /// Whether the graph takes [`STATS_INPUTS`], i.e. whether [`Engine::run_with_stats`] can
+    /// replace the per-image standardisation statistics.
+    pub fn has_stats(&self) -> bool {
+        self.has_stats
     }
 
     /// The model's manifest.
@@ -122,6 +162,19 @@ impl Engine {
     /// Runs the core graph on one pair of intensity planes and returns (disparity, sigma), both the
     /// size of the input, disparity signed in pixels of the left view.
     pub fn run(&mut self, left: &Plane, right: &Plane) -> Result<(Plane, Plane)> {
+        self.run_with_stats(left, right, None)
+    }
+
+    /// [`Engine::run`] with the graph standardising the views by the given (left, right)
+    /// statistics instead of each plane's own, fed as (mean, std, 1). `None`, or a graph without
+    /// [`STATS_INPUTS`] (see [`Engine::has_stats`]), leaves the inputs at their default: each
+    /// plane's own statistics.
+    pub fn run_with_stats(
+        &mut self,
+        left: &Plane,
+        right: &Plane,
+        stats: Option<(ViewStats, ViewStats)>,
+    ) -> Result<(Plane, Plane)> {
         if (left.width, left.height) != (right.width, right.height) {
             return Err(cbem::Error::SizeMismatch {
                 what: "left and right views".into(),
@@ -150,16 +203,24 @@ impl Engine {
             .map_err(|e| Error::ort("preparing the left input", e))?;
         let rt = TensorRef::from_array_view((shape, right.data.as_slice()))
             .map_err(|e| Error::ort("preparing the right input", e))?;
+        let stats = stats
+            .filter(|_| self.has_stats)
+            .map(|(l, r)| [[l.mean, l.std, 1.0], [r.mean, r.std, 1.0]]);
+        let mut inputs = ort::inputs!["left" => lt, "right" => rt];
+        if let Some(st) = &stats {
+            for (name, v) in STATS_INPUTS.iter().zip(st) {
+                let t = TensorRef::from_array_view(([1usize, 3], v.as_slice()))
+                    .map_err(|e| Error::ort(format!("preparing input {name:?}"), e))?;
+                inputs.push(((*name).into(), t.into()));
+            }
+        }
         let dir = self.dir.clone();
-        let outputs = self
-            .session
-            .run(ort::inputs!["left" => lt, "right" => rt])
-            .map_err(|e| {
-                Error::ort(
-                    format!("model {}: running the core graph on {w}x{h}", dir.display()),
-                    e,
-                )
-            })?;
+        let outputs = self.session.run(inputs).map_err(|e| {
+            Error::ort(
+                format!("model {}: running the core graph on {w}x{h}", dir.display()),
+                e,
+            )
+        })?;
         let extract = |name: &str| -> Result<Plane> {
             let value = outputs
                 .get(name)
@@ -189,6 +250,36 @@ impl Engine {
         let sigma = extract(OUTPUTS[1])?;
         Ok((disparity, sigma))
     }
+}
+
+/// Checks the optional [`STATS_INPUTS`] found in a graph: both or neither, each an f32 tensor of
+/// rank 2 (declared [1, 3]). Returns whether the graph has them.
+fn check_stats(dir: &Path, found: &[(String, ValueType)]) -> Result<bool> {
+    let mut names: Vec<&str> = found.iter().map(|(n, _)| n.as_str()).collect();
+    names.sort_unstable();
+    names.dedup();
+    if names.is_empty() {
+        return Ok(false);
+    }
+    if names.len() != STATS_INPUTS.len() {
+        return Err(Error::model(
+            dir,
+            format!(
+                "graph has {names:?} but optional stats inputs come as the pair {STATS_INPUTS:?}"
+            ),
+        ));
+    }
+    for (name, ty) in found {
+        let ok = matches!(ty, ValueType::Tensor { ty, shape, .. }
+            if *ty == TensorElementType::Float32 && shape.len() == 2);
+        if !ok {
+            return Err(Error::model(
+                dir,
+                format!("graph input {name:?} is {ty}, the contract wants f32 [1,3]"),
+            ));
+        }
+    }
+    Ok(true)
 }
 
 /// Checks that a graph's inputs or outputs are exactly `want`, all f32 tensors of rank 4.

@@ -14,7 +14,7 @@
 //! time (see [`Source`]). Tiled inputs and the default outputs have no width dependence.
 
 use crate::error::{Error, Result};
-use crate::model::Engine;
+use crate::model::{Engine, ViewStats};
 use crate::stream::{tiff_tile, SampleType, Source, TileWriter};
 use crate::tiling::{run_band, Flipped, Plan, TileOut};
 use crate::{ortlib, preview};
@@ -43,6 +43,18 @@ pub const DEFAULT_MARGIN: usize = 128;
 /// preview costs the same memory for every scene.
 pub const PREVIEW_MAX: usize = 2048;
 
+/// When `infer` feeds whole-scene statistics to the graph's optional stats inputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum SceneStats {
+    /// When the scene runs as more than one tile (whole-image runs stay as they always were).
+    #[default]
+    Auto,
+    /// Always, also for a single tile.
+    Always,
+    /// Never: every tile is standardised by its own statistics.
+    Never,
+}
+
 /// What `infer` is asked to do (the CLI's arguments, resolved).
 #[derive(Debug, Clone)]
 pub struct Job {
@@ -68,6 +80,8 @@ pub struct Job {
     pub tile: usize,
     /// Context margin.
     pub margin: usize,
+    /// When to standardise tiles by whole-scene statistics.
+    pub scene_stats: SceneStats,
     /// Show a progress bar on stderr (only drawn when stderr is a terminal).
     pub progress: bool,
 }
@@ -120,6 +134,8 @@ pub struct InferReport {
     pub margin: usize,
     /// Graph runs (twice the tile count with a right disparity or LR mask).
     pub tiles: usize,
+    /// Whole-scene (left, right) statistics fed to the graph, if any.
+    pub scene_stats: Option<(ViewStats, ViewStats)>,
     /// Pixels written as -999 because the model gave a non-finite value.
     pub invalid_pixels: usize,
     /// Fraction of LR-consistent pixels, with `--lr-mask`.
@@ -167,6 +183,12 @@ impl InferReport {
             self.tile,
             self.margin
         );
+        if let Some((l, r)) = self.scene_stats {
+            s += &format!(
+                "standardised by whole-scene statistics: left mean {:.4} std {:.4}, right mean {:.4} std {:.4}\n",
+                l.mean, l.std, r.mean, r.std
+            );
+        }
         if let Some((lo, hi)) = self.disparity_min_max {
             s += &format!("disparity range {lo:.2} .. {hi:.2} px");
         }
@@ -346,8 +368,12 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
         .into());
     }
     let (w, h) = (left.width, left.height);
-    left.scan()?;
-    right.scan()?;
+    let view_stats = |s: crate::stream::ScanStats| ViewStats {
+        mean: s.mean as f32,
+        std: s.std as f32,
+    };
+    let left_stats = view_stats(left.scan()?);
+    let right_stats = view_stats(right.scan()?);
     let read_ms = ms(t);
 
     let t = Instant::now();
@@ -422,7 +448,26 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     let mut minmax: Option<(f32, f32)> = None;
     let t = Instant::now();
     let dir = job.model.clone();
-    let mut model = |l: &Plane, r: &Plane| engine.run(l, r);
+    // A tile standardised by its own mean and std sees other intensities than the whole scene
+    // would, which moved disparities by up to 3 px at 1024 px with 256 px tiles; the scene's
+    // statistics (from the validation scan above, over the same [0,1] intensities the graph gets)
+    // make every tile see what whole-image inference sees. A single tile is the whole image, so
+    // by default it keeps the graph's own statistics and its results stay as they always were.
+    //
+    // The right view's statistics are those of the unshifted view: with a range shift the
+    // whole-image graph sees `shift` edge-replicated columns instead (a bias of order
+    // shift / width, well below the per-tile variation this removes), but computing them on the
+    // shifted view would need a second pass per range. Flipping changes neither statistic, so
+    // the mirrored pass for the right disparity gets the same values with the views swapped.
+    let use_stats = engine.has_stats()
+        && match job.scene_stats {
+            SceneStats::Auto => plan.tiles() > 1,
+            SceneStats::Always => true,
+            SceneStats::Never => false,
+        };
+    let scene_stats = use_stats.then_some((left_stats, right_stats));
+    let flipped_stats = scene_stats.map(|(l, r)| (r, l));
+    let mut model = |l: &Plane, r: &Plane, st| engine.run_with_stats(l, r, st);
     // Full-width disparity of the current band, left and right reference, for the LR check.
     let (mut band_l, mut band_r): (Vec<f32>, Vec<f32>) = (Vec::new(), Vec::new());
     for (y0, y1) in plan.rows() {
@@ -437,7 +482,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
             &mut right,
             (y0, y1),
             shift,
-            &mut model,
+            |l: &Plane, r: &Plane| model(l, r, scene_stats),
             |mut t: TileOut| {
                 bar.inc(1);
                 let (x0, x1) = t.cols;
@@ -480,7 +525,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
                 &mut Flipped(&mut left),
                 (y0, y1),
                 shift,
-                &mut model,
+                |l: &Plane, r: &Plane| model(l, r, flipped_stats),
                 |mut t: TileOut| {
                     bar.inc(1);
                     sanitize(&mut t.disp.data);
@@ -555,6 +600,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
         tile: plan.tile,
         margin: plan.margin,
         tiles: runs,
+        scene_stats,
         invalid_pixels: invalid,
         lr_consistent: job
             .lr_mask

@@ -9,7 +9,9 @@
 //! only the interior [x0, x1) x [y0, y1) of the output is kept (cropping, no blending). Where a
 //! window is clipped, the whole-image run sees the same image border, so clipping keeps the
 //! result equal to whole-image inference up to the effects of the graph's per-input
-//! standardisation (see `cbem-run infer --help` and the crate README for measured agreement).
+//! standardisation. Graphs with the `left_stats`/`right_stats` inputs are fed whole-scene
+//! statistics when tiling ([`crate::scene`]), which removes that effect: on the shipped tiny
+//! model, 1024 px, 256 px tiles, max 1.3e-2 / mean 4e-4 px instead of 3.1 / 0.07 px.
 
 use crate::error::Result;
 use crate::stream::Source;

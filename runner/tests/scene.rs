@@ -423,3 +423,82 @@ fn eval_report_has_score_quality_per_image_and_pooled() {
     );
     assert_eq!(v["score"]["per_image"][1]["name"], "b");
 }
+
+/// Max and mean absolute difference of two equally sized maps.
+fn abs_diff(a: &[f32], b: &[f32]) -> (f32, f64) {
+    assert_eq!(a.len(), b.len());
+    let (mut max, mut sum) = (0f32, 0f64);
+    for (x, y) in a.iter().zip(b) {
+        let d = (x - y).abs();
+        max = max.max(d);
+        sum += f64::from(d);
+    }
+    (max, sum / a.len() as f64)
+}
+
+#[test]
+fn scene_stats_make_tiles_agree_with_the_whole_image_on_the_shipped_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = cbem::data::synth::domain("city-a").unwrap();
+    cfg.size = 512;
+    let pair = cbem::data::synth::generate_pair(&cfg, 3, 0);
+    let p = |n: &str| dir.path().join(n);
+    cbem::data::raster::write_raster_tiff(&p("l.tif"), &pair.left).unwrap();
+    cbem::data::raster::write_raster_tiff(&p("r.tif"), &pair.right).unwrap();
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tiny");
+    let (lp, rp) = (p("l.tif"), p("r.tif"));
+    let infer = |tag: &str, extra: &[&str]| {
+        let (d, rd) = (p(&format!("{tag}.tif")), p(&format!("{tag}-r.tif")));
+        let mut args = vec![
+            "--threads",
+            "2",
+            "infer",
+            "--model",
+            s(&model),
+            "--left",
+            s(&lp),
+            "--right",
+            s(&rp),
+            "--out",
+            s(&d),
+            "--right-out",
+            s(&rd),
+        ];
+        args.extend_from_slice(extra);
+        let text = ok(&run(&args));
+        let read = |f: &Path| read_disparity(f).unwrap().data;
+        (text, read(&d), read(&rd))
+    };
+    let (whole_text, whole, whole_r) = infer("whole", &["--tile", "0"]);
+    assert!(
+        !whole_text.contains("whole-scene statistics"),
+        "{whole_text}"
+    );
+    let (tiled_text, tiled, tiled_r) = infer("tiled", &["--tile", "256"]);
+    assert!(
+        tiled_text.contains("whole-scene statistics"),
+        "{tiled_text}"
+    );
+    let (_, own, _) = infer("own", &["--tile", "256", "--scene-stats", "never"]);
+    let (max, mean) = abs_diff(&whole, &tiled);
+    let (rmax, rmean) = abs_diff(&whole_r, &tiled_r);
+    let (omax, omean) = abs_diff(&whole, &own);
+    eprintln!(
+        "512 px, tile 256, margin {}: scene stats max {max:.2e} mean {mean:.2e} (right view max \
+         {rmax:.2e} mean {rmean:.2e}); per-tile stats max {omax:.2e} mean {omean:.2e}",
+        cbem_runner::scene::DEFAULT_MARGIN
+    );
+    // Measured (2 threads): max 5.8e-4 / mean 2.1e-5 px left, 3.7e-4 / 2.0e-5 right, against
+    // 3.6 / 0.16 px with per-tile statistics. With equal statistics what is left is the part of
+    // the receptive field beyond the 128 px margin (a one-pixel change moves the output by
+    // 1e-2 px only within ~64-76 px, so the tail is far smaller) and f32 summation order over
+    // differently padded windows. 5e-3 / 2e-4 px is about 10x the measurement, and two orders
+    // below what per-tile normalisation (or stats not reaching the graph) gives.
+    for (what, m, a) in [("left", max, mean), ("right", rmax, rmean)] {
+        assert!(m <= 5e-3 && a <= 2e-4, "{what}: max {m} mean {a}");
+    }
+    assert!(
+        omax > 10.0 * max,
+        "per-tile statistics should be clearly worse: {omax} vs {max}"
+    );
+}

@@ -9,7 +9,7 @@
 use candle_core::Device;
 use cbem::model::CoreModel;
 use cbem::train::{load_run, plane_tensor, tensor_plane};
-use cbem_runner::model::Engine;
+use cbem_runner::model::{Engine, ViewStats};
 use cbem_tests::{abs_diff, textured_pair, write_untrained_run};
 
 const DISP_TOL: f32 = 1e-4;
@@ -19,11 +19,25 @@ fn candle_forward(
     l: &cbem::data::raster::Plane,
     r: &cbem::data::raster::Plane,
 ) -> (Vec<f32>, Vec<f32>) {
+    candle_forward_with(model, l, r, None)
+}
+
+fn candle_forward_with(
+    model: &CoreModel,
+    l: &cbem::data::raster::Plane,
+    r: &cbem::data::raster::Plane,
+    stats: Option<(ViewStats, ViewStats)>,
+) -> (Vec<f32>, Vec<f32>) {
     let dev = Device::Cpu;
+    let pick = |f: fn(&(ViewStats, ViewStats)) -> ViewStats| {
+        stats.as_ref().map(f).map(|v| (v.mean, v.std))
+    };
     let out = model
-        .forward(
+        .forward_with_stats(
             &plane_tensor(l, &dev).unwrap(),
             &plane_tensor(r, &dev).unwrap(),
+            pick(|s| s.0),
+            pick(|s| s.1),
         )
         .unwrap();
     (
@@ -54,4 +68,67 @@ fn exported_core_matches_candle_on_two_sizes() {
         assert!(dmax <= DISP_TOL, "{w}x{h}: disparity max abs diff {dmax}");
         assert!(smax <= DISP_TOL, "{w}x{h}: sigma max abs diff {smax}");
     }
+}
+
+#[test]
+fn exported_core_matches_candle_with_given_stats_and_defaults_to_per_image() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let out = tmp.path().join("model");
+    write_untrained_run(&run, "tiny", 12).unwrap();
+    cbem::exporter::export_run(&run, &out, "tiny").unwrap();
+    let (_, _, model) = load_run(&run).unwrap();
+    let mut engine = Engine::load(cbem_tests::ort_env(), &out, 2).unwrap();
+    assert!(engine.has_stats(), "an exported graph has the stats inputs");
+    let (l, r) = textured_pair(77, 45, 4.0);
+    // Statistics far from the planes' own, so that an override that does not reach the graph
+    // (onnxruntime folding the default) shows as a large difference.
+    let stats = (
+        ViewStats {
+            mean: 0.2,
+            std: 0.05,
+        },
+        ViewStats {
+            mean: 0.7,
+            std: 0.3,
+        },
+    );
+    let (cd, cs) = candle_forward_with(&model, &l, &r, Some(stats));
+    let (od, os) = engine.run_with_stats(&l, &r, Some(stats)).unwrap();
+    let (dmax, _) = abs_diff(&cd, &od.data);
+    let (smax, _) = abs_diff(&cs, &os.data);
+    eprintln!("with stats: disparity max {dmax:.2e}, sigma max {smax:.2e}");
+    assert!(dmax <= DISP_TOL && smax <= DISP_TOL, "{dmax} {smax}");
+    // w = 0 (the default, nothing fed) is the per-image standardisation: equal to candle's
+    // stats-free forward within the parity tolerance, and clearly unlike the override.
+    let (pd, _) = candle_forward(&model, &l, &r);
+    let (dd, _) = engine.run(&l, &r).unwrap();
+    let (dmax0, _) = abs_diff(&pd, &dd.data);
+    assert!(dmax0 <= DISP_TOL, "default vs candle per-image: {dmax0}");
+    let (moved, _) = abs_diff(&dd.data, &od.data);
+    assert!(
+        moved > 100.0 * DISP_TOL,
+        "the override changed nothing ({moved})"
+    );
+    // Feeding each plane's own statistics reproduces the default up to f32 rounding of the
+    // statistics (the graph's own are f32 reductions, these are f64 sums rounded once).
+    let own = |p: &cbem::data::raster::Plane| {
+        let n = p.data.len() as f64;
+        let m = p.data.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
+        let v = p
+            .data
+            .iter()
+            .map(|&v| (f64::from(v) - m).powi(2))
+            .sum::<f64>()
+            / n;
+        ViewStats {
+            mean: m as f32,
+            std: v.sqrt() as f32,
+        }
+    };
+    let (ed, _) = engine
+        .run_with_stats(&l, &r, Some((own(&l), own(&r))))
+        .unwrap();
+    let (dmax1, _) = abs_diff(&dd.data, &ed.data);
+    assert!(dmax1 <= DISP_TOL, "own stats fed vs default: {dmax1}");
 }
