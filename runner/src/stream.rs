@@ -582,39 +582,7 @@ fn read_geo<R: std::io::Read + std::io::Seek>(
     path: &Path,
     dec: &mut Decoder<R>,
 ) -> Result<Option<GeoTags>> {
-    let f64s = |dec: &mut Decoder<R>, tag: Tag| -> Result<Option<Vec<f64>>> {
-        match dec.find_tag(tag).map_err(|e| tiff_err(path, e))? {
-            None => Ok(None),
-            Some(v) => v.into_f64_vec().map(Some).map_err(|e| tiff_err(path, e)),
-        }
-    };
-    let pixel_scale = f64s(dec, Tag::ModelPixelScaleTag)?;
-    let tiepoint = f64s(dec, Tag::ModelTiepointTag)?;
-    let transformation = f64s(dec, Tag::ModelTransformationTag)?;
-    let double_params = f64s(dec, Tag::GeoDoubleParamsTag)?;
-    let key_directory = match dec
-        .find_tag(Tag::GeoKeyDirectoryTag)
-        .map_err(|e| tiff_err(path, e))?
-    {
-        None => None,
-        Some(v) => Some(v.into_u16_vec().map_err(|e| tiff_err(path, e))?),
-    };
-    let ascii_params = match dec
-        .find_tag(Tag::GeoAsciiParamsTag)
-        .map_err(|e| tiff_err(path, e))?
-    {
-        None => None,
-        Some(v) => Some(v.into_string().map_err(|e| tiff_err(path, e))?),
-    };
-    let geo = GeoTags {
-        pixel_scale,
-        tiepoint,
-        transformation,
-        key_directory,
-        double_params,
-        ascii_params,
-    };
-    Ok(if geo.is_empty() { None } else { Some(geo) })
+    Ok(cbem::data::raster::read_geo(path, dec)?)
 }
 
 #[cfg(test)]

@@ -429,7 +429,9 @@ fn result_kind(r: &DecodingResult) -> &'static str {
     }
 }
 
-fn read_geo<R: std::io::Read + std::io::Seek>(
+/// Reads the GeoTIFF tags of the decoder's current image, if it has any (`path` names the file
+/// in errors). Shared with the runner's streaming reader.
+pub fn read_geo<R: std::io::Read + std::io::Seek>(
     path: &Path,
     dec: &mut Decoder<R>,
 ) -> Result<Option<GeoTags>> {
