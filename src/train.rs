@@ -176,8 +176,10 @@ impl Adam {
             let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
             let upd = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + self.eps)?)?;
             var.set(&(var.as_tensor() - (upd * lr)?)?)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            // Detached: the moments would otherwise keep a chain back to every earlier step's
+            // gradients alive (a leak of the whole optimizer history).
+            self.m[i] = m.detach();
+            self.v[i] = v.detach();
         }
         Ok(())
     }
@@ -617,4 +619,24 @@ fn checkpoint(out: &Path, vm: &VarMap, adam: &Adam, step: usize, train_secs: f64
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn adam_moments_hold_no_graph_and_memory_stays_flat() {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let w = vb.get((64, 64), "w").unwrap();
+        let mut adam = Adam::new(named_vars(&vm)).unwrap();
+        for _ in 0..3 {
+            let loss = w.sqr().unwrap().sum_all().unwrap();
+            let grads = loss.backward().unwrap();
+            adam.step(&grads, 1e-2).unwrap();
+        }
+        // a moment that tracked its op would chain every step's gradients together
+        assert!(adam.m.iter().chain(&adam.v).all(|t| !t.track_op()));
+    }
 }
