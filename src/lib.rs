@@ -14,6 +14,8 @@ pub mod metrics;
 #[cfg(feature = "train")]
 pub mod bench;
 #[cfg(feature = "train")]
+pub mod cbem;
+#[cfg(feature = "train")]
 pub mod config;
 #[cfg(feature = "train")]
 pub mod exporter;

@@ -1,6 +1,7 @@
 //! `cbem`: synthesise data, train the core model without ground truth, export it to ONNX.
 
 use anyhow::{bail, Context, Result};
+use cbem::cbem::{CbemConfig, CbemRunConfig, CbemTrainConfig};
 use cbem::config::{ModelConfig, TrainConfig};
 use cbem::data::dataset::{list_pairs, load_sample, Format};
 use cbem::data::synth::{domain as synth_domain, write_us3d};
@@ -101,6 +102,76 @@ enum Cmd {
         /// Model name recorded in model.json (default: the preset).
         #[arg(long)]
         name: Option<String>,
+    },
+    /// Train CBEM (error prediction) on labelled pairs with a trained core run frozen.
+    TrainCbem {
+        /// The core's run folder (written by `cbem train`).
+        #[arg(long)]
+        core: PathBuf,
+        /// Labelled pairs (with ground truth), ideally of another domain.
+        #[arg(long)]
+        labelled: PathBuf,
+        /// Layout of the labelled folder: us3d, whu or folder.
+        #[arg(long, default_value = "us3d")]
+        format: String,
+        /// CBEM run folder (config, checkpoints, log, cbem.safetensors).
+        #[arg(long)]
+        out: PathBuf,
+        /// CBEM preset: tiny or small.
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// Continue the run in --out from its newest checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Override the number of steps.
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Override the steps between checkpoints.
+        #[arg(long)]
+        epoch_steps: Option<usize>,
+        /// Override the crop side.
+        #[arg(long)]
+        crop: Option<usize>,
+        /// Override the batch size.
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Override the learning rate.
+        #[arg(long)]
+        lr: Option<f64>,
+        /// Override the seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Stop at the first checkpoint once this many steps are done (continue with --resume).
+        #[arg(long)]
+        stop_after: Option<usize>,
+    },
+    /// AUROC of a CBEM run's score and of the core's raw sigma for |error| > 1 px.
+    EvalCbem {
+        /// The CBEM run folder (its config names the core run).
+        #[arg(long)]
+        cbem: PathBuf,
+        /// Another core run than the one CBEM was trained with.
+        #[arg(long)]
+        core: Option<PathBuf>,
+        /// Labelled pairs to evaluate on.
+        #[arg(long)]
+        data: PathBuf,
+        /// Layout: us3d, whu or folder.
+        #[arg(long, default_value = "us3d")]
+        format: String,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Add cbem.onnx (and its sha256 in model.json) to a model folder exported from the core run
+    /// the CBEM run was trained with.
+    ExportCbem {
+        /// The CBEM run folder.
+        #[arg(long)]
+        run: PathBuf,
+        /// The existing model folder (holding core.onnx and model.json).
+        #[arg(long)]
+        core_model: PathBuf,
     },
     /// Time training steps and candle inference of the presets.
     Bench {
@@ -261,6 +332,111 @@ fn run(cli: Cli) -> Result<()> {
                 m.name,
                 out.display(),
                 &m.core.sha256[..16]
+            );
+        }
+        Cmd::TrainCbem {
+            core,
+            labelled,
+            format,
+            out,
+            preset,
+            resume,
+            steps,
+            epoch_steps,
+            crop,
+            batch,
+            lr,
+            seed,
+            stop_after,
+        } => {
+            let cfg_path = out.join(cbem::train::files::CONFIG);
+            let mut rc: CbemRunConfig = if resume && cfg_path.is_file() {
+                serde_json::from_str(&std::fs::read_to_string(&cfg_path)?)
+                    .with_context(|| format!("{}", cfg_path.display()))?
+            } else {
+                CbemRunConfig {
+                    cbem: CbemConfig::preset(&preset)?,
+                    train: CbemTrainConfig::preset(&preset),
+                    core,
+                    labelled,
+                    format: format.clone(),
+                }
+            };
+            let tc = &mut rc.train;
+            if let Some(v) = steps {
+                tc.steps = v;
+            }
+            if let Some(v) = epoch_steps {
+                tc.steps_per_epoch = v.max(1);
+            }
+            if let Some(v) = crop {
+                tc.crop = v;
+            }
+            if let Some(v) = batch {
+                tc.batch = v.max(1);
+            }
+            if let Some(v) = lr {
+                tc.lr = v;
+            }
+            if let Some(v) = seed {
+                tc.seed = v;
+            }
+            rc.format.parse::<Format>()?;
+            let t = Instant::now();
+            let opts = cbem::cbem::CbemTrainOptions {
+                out: out.clone(),
+                resume,
+                stop_at: stop_after,
+            };
+            let sum = cbem::cbem::train_cbem(&rc, &opts)?;
+            println!(
+                "{}: {}/{} steps in {:.1}s, recent loss {:.4}; weights {}",
+                if sum.finished {
+                    "finished"
+                } else {
+                    "stopped (continue with --resume)"
+                },
+                sum.steps_done,
+                rc.train.steps,
+                t.elapsed().as_secs_f64(),
+                sum.last_loss,
+                sum.weights.display()
+            );
+        }
+        Cmd::EvalCbem {
+            cbem: run,
+            core,
+            data,
+            format,
+            json,
+        } => {
+            let (rc, _, model) = cbem::cbem::load_cbem_run(&run)?;
+            let core_run = core.unwrap_or(rc.core.clone());
+            let (_, _, core_model) = cbem::train::load_run(&core_run)?;
+            let samples = cbem::cbem::load_labelled(&data, format.parse()?)?;
+            let ev = cbem::cbem::evaluate(&core_model, &model, &samples)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&ev)?);
+            } else {
+                let f = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.4}"));
+                println!(
+                    "{} pairs of {}: core bad1 {:.2}%, AUROC CBEM {}, AUROC sigma {}",
+                    ev.pairs,
+                    data.display(),
+                    100.0 * ev.bad1,
+                    f(ev.auroc_cbem),
+                    f(ev.auroc_sigma)
+                );
+            }
+        }
+        Cmd::ExportCbem { run, core_model } => {
+            let m = cbem::cbem::export_cbem(&run, &core_model)?;
+            let e = m.cbem.as_ref().expect("set by export_cbem");
+            println!(
+                "added {} to {} (sha256 {})",
+                e.file,
+                core_model.display(),
+                &e.sha256[..16]
             );
         }
         Cmd::Bench {

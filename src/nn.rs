@@ -228,3 +228,51 @@ pub fn emit_upsample2(g: &mut GraphBuilder, x: &str) -> String {
         ],
     )
 }
+
+/// A 3x3 transposed 2-D convolution with bias that doubles H and W (stride 2, padding 1, output
+/// padding 1): the way up of CBEM's 2-D hourglasses.
+#[derive(Debug, Clone)]
+pub struct ConvTranspose2d {
+    w: Tensor,
+    b: Tensor,
+    path: String,
+}
+
+/// Builds a [`ConvTranspose2d`] under `vb`; the weight is [cin, cout, 3, 3] (PyTorch/ONNX).
+pub fn conv_transpose2d(vb: VarBuilder, cin: usize, cout: usize) -> Result<ConvTranspose2d> {
+    let w = vb.get_with_hints((cin, cout, 3, 3), "weight", KAIMING)?;
+    let b = vb.get_with_hints(cout, "bias", Init::Const(0.0))?;
+    Ok(ConvTranspose2d {
+        w,
+        b,
+        path: vb.prefix(),
+    })
+}
+
+impl Module for ConvTranspose2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        cbem_kernels::conv_transpose2d(
+            x,
+            &self.w,
+            Some(&self.b),
+            cbem_kernels::ConvTranspose2dParams::new(2, 1, 1),
+        )
+    }
+}
+
+impl Emit for ConvTranspose2d {
+    fn emit(&self, g: &mut GraphBuilder, x: &str) -> EmitResult {
+        let w = g.weight_tensor(&format!("{}.weight", self.path), &self.w)?;
+        let b = g.weight_tensor(&format!("{}.bias", self.path), &self.b)?;
+        Ok(g.node(
+            "ConvTranspose",
+            &[x, &w, &b],
+            vec![
+                Attr::Ints("kernel_shape", vec![3, 3]),
+                Attr::Ints("pads", vec![1, 1, 1, 1]),
+                Attr::Ints("strides", vec![2, 2]),
+                Attr::Ints("output_padding", vec![1, 1]),
+            ],
+        ))
+    }
+}

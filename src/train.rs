@@ -70,7 +70,7 @@ pub struct Latest {
     pub train_secs: f64,
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     serde_json::from_str(&text).map_err(|source| Error::Json {
         path: path.to_path_buf(),
@@ -78,7 +78,7 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     })
 }
 
-fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
+pub(crate) fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
     let text = serde_json::to_string_pretty(v).map_err(|source| Error::Json {
         path: path.to_path_buf(),
         source,
@@ -241,7 +241,7 @@ impl TrainData {
     }
 }
 
-fn planes_to_tensor(planes: &[&Plane], dev: &Device) -> Result<Tensor> {
+pub(crate) fn planes_to_tensor(planes: &[&Plane], dev: &Device) -> Result<Tensor> {
     let (w, h) = (planes[0].width, planes[0].height);
     let mut data = Vec::with_capacity(planes.len() * w * h);
     for p in planes {
@@ -262,7 +262,7 @@ pub fn tensor_plane(t: &Tensor) -> Result<Plane> {
     Ok(Plane::new(w, h, t.flatten_all()?.to_vec1::<f32>()?))
 }
 
-fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
+pub(crate) fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step as u64)
 }
 
@@ -418,7 +418,7 @@ pub fn load_run(run: &Path) -> Result<(RunConfig, VarMap, CoreModel)> {
 
 /// Keeps the log lines of steps up to `step`: a run killed after its last checkpoint logged steps
 /// that the resumed run repeats.
-fn truncate_log(path: &Path, step: usize) -> Result<()> {
+pub(crate) fn truncate_log(path: &Path, step: usize) -> Result<()> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Ok(());
     };
@@ -587,7 +587,7 @@ pub fn train(rc: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     })
 }
 
-fn var_tensors(vm: &VarMap) -> HashMap<String, Tensor> {
+pub(crate) fn var_tensors(vm: &VarMap) -> HashMap<String, Tensor> {
     named_vars(vm)
         .into_iter()
         .map(|(k, v)| (k, v.as_tensor().clone()))
@@ -596,7 +596,13 @@ fn var_tensors(vm: &VarMap) -> HashMap<String, Tensor> {
 
 /// Writes weights and optimizer state for `step`, then the `latest.json` pointer, then removes
 /// older checkpoints. A kill at any point leaves the previous pointer and its files intact.
-fn checkpoint(out: &Path, vm: &VarMap, adam: &Adam, step: usize, train_secs: f64) -> Result<()> {
+pub(crate) fn checkpoint(
+    out: &Path,
+    vm: &VarMap,
+    adam: &Adam,
+    step: usize,
+    train_secs: f64,
+) -> Result<()> {
     let w = format!("checkpoints/weights-{step:07}.safetensors");
     let o = format!("checkpoints/optim-{step:07}.safetensors");
     save_tensors(&out.join(&w), &var_tensors(vm))?;

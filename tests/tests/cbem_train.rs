@@ -1,0 +1,127 @@
+//! CBEM end to end: training with the core frozen resumes exactly, `export_cbem` adds a
+//! `cbem.onnx` that computes what the trained candle model computes to a model folder whose
+//! core stays untouched and still loads in the runner, and refuses a folder of another core.
+
+use candle_core::Device;
+use cbem::cbem::{
+    export_cbem, load_cbem_run, train_cbem, CbemConfig, CbemRunConfig, CbemTrainConfig,
+    CbemTrainOptions, CBEM_ONNX, CBEM_WEIGHTS, INPUTS, OUTPUT,
+};
+use cbem::manifest::{sha256_file, Manifest};
+use cbem::train::{load_run, plane_tensor};
+use cbem_tests::{abs_diff, run_onnx, textured_pair, write_untrained_run};
+use std::path::Path;
+
+fn run_config(core: &Path, labelled: &Path) -> CbemRunConfig {
+    CbemRunConfig {
+        cbem: CbemConfig::preset("tiny").unwrap(),
+        train: CbemTrainConfig {
+            steps: 4,
+            steps_per_epoch: 2,
+            crop: 40,
+            batch: 2,
+            ..CbemTrainConfig::preset("tiny")
+        },
+        core: core.to_path_buf(),
+        labelled: labelled.to_path_buf(),
+        format: "us3d".into(),
+    }
+}
+
+fn train_lines(run: &Path) -> usize {
+    std::fs::read_to_string(run.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .filter(|l| l.contains("\"train\""))
+        .count()
+}
+
+#[test]
+fn cbem_trains_resumes_exports_and_matches_its_graph() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let (core, model_dir) = (t.join("core"), t.join("model"));
+    write_untrained_run(&core, "tiny", 7).unwrap();
+    cbem::exporter::export_run(&core, &model_dir, "tiny").unwrap();
+    let core_sha = Manifest::load(&model_dir).unwrap().core.sha256;
+    let labelled = t.join("labelled");
+    let mut synth = cbem::data::synth::domain("city-b").unwrap();
+    synth.size = 64;
+    cbem::data::synth::write_us3d(&labelled, &synth, 1, 2, "SYN").unwrap();
+    let rc = run_config(&core, &labelled);
+
+    let (a, b) = (t.join("cbem_a"), t.join("cbem_b"));
+    let opts = |out: &Path, resume, stop_at| CbemTrainOptions {
+        out: out.to_path_buf(),
+        resume,
+        stop_at,
+    };
+    let sa = train_cbem(&rc, &opts(&a, false, None)).unwrap();
+    assert!(sa.finished && sa.steps_done == 4 && sa.last_loss.is_finite());
+    let first = train_cbem(&rc, &opts(&b, false, Some(2))).unwrap();
+    assert!(!first.finished);
+    assert_eq!(first.steps_done, 2);
+    // a second fresh run into the same folder is refused
+    assert!(train_cbem(&rc, &opts(&b, false, None)).is_err());
+    let second = train_cbem(&rc, &opts(&b, true, None)).unwrap();
+    assert!(second.finished);
+    let wa = candle_core::safetensors::load(a.join(CBEM_WEIGHTS), &Device::Cpu).unwrap();
+    let wb = candle_core::safetensors::load(b.join(CBEM_WEIGHTS), &Device::Cpu).unwrap();
+    assert_eq!(wa.len(), wb.len());
+    assert!(wa.keys().all(|k| k.starts_with("cbem.")));
+    for (k, va) in &wa {
+        let va: Vec<f32> = va.flatten_all().unwrap().to_vec1().unwrap();
+        let vb: Vec<f32> = wb[k].flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(va, vb, "{k} differs after resume");
+    }
+    assert_eq!(train_lines(&a), 4);
+    assert_eq!(train_lines(&b), 4);
+
+    // export into the core's model folder
+    let m = export_cbem(&a, &model_dir).unwrap();
+    let entry = m.cbem.clone().unwrap();
+    assert_eq!(entry.file, CBEM_ONNX);
+    assert_eq!(
+        entry.sha256,
+        sha256_file(&model_dir.join(CBEM_ONNX)).unwrap()
+    );
+    let reloaded = Manifest::load(&model_dir).unwrap();
+    assert_eq!(reloaded.cbem, Some(entry));
+    assert_eq!(reloaded.core.sha256, core_sha);
+    assert_eq!(reloaded.provenance["cbem"]["output"], OUTPUT);
+    let env = cbem_tests::ort_env();
+    cbem_runner::model::Engine::load(env, &model_dir, 1).unwrap();
+
+    // the exported graph computes the trained model's score on the core's outputs
+    let (_, _, core_model) = load_run(&core).unwrap();
+    let (_, _, cbem_model) = load_cbem_run(&a).unwrap();
+    let dev = Device::Cpu;
+    let (l, r) = textured_pair(77, 50, 2.0);
+    let (l, r) = (
+        plane_tensor(&l, &dev).unwrap(),
+        plane_tensor(&r, &dev).unwrap(),
+    );
+    let out = core_model.forward(&l, &r).unwrap();
+    let ins = [l, r, out.disp, out.sigma];
+    let want: Vec<f32> = cbem_model
+        .score(&ins[0], &ins[1], &ins[2], &ins[3])
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let bytes = std::fs::read(model_dir.join(CBEM_ONNX)).unwrap();
+    let feed: Vec<_> = INPUTS.iter().copied().zip(ins.iter()).collect();
+    let got = run_onnx(env, &bytes, &feed, &[OUTPUT]).unwrap().remove(0);
+    let (max, _) = abs_diff(&want, &got);
+    assert!(max <= 1e-5, "exported CBEM differs from candle by {max}");
+
+    // a model folder of another core is refused, and left as it was
+    let (other, other_dir) = (t.join("other"), t.join("other_model"));
+    write_untrained_run(&other, "tiny", 8).unwrap();
+    cbem::exporter::export_run(&other, &other_dir, "tiny").unwrap();
+    let err = export_cbem(&a, &other_dir).unwrap_err().to_string();
+    assert!(err.contains("differ"), "{err}");
+    assert!(!other_dir.join(CBEM_ONNX).exists());
+    assert!(Manifest::load(&other_dir).unwrap().cbem.is_none());
+}
