@@ -16,17 +16,17 @@
 use crate::data::dataset::{list_pairs, load_sample, Format, StereoSample};
 use crate::data::raster::Plane;
 use crate::error::{Error, Result};
+use crate::fsutil;
 use crate::manifest::{sha256_file, FileEntry, Manifest};
 use crate::metrics::gt_valid;
 use crate::model::CoreModel;
-use crate::nn::{self, act, Act, Conv2d, ConvTranspose2d, Emit, EmitResult};
+use crate::nn::{self, act, Act, Conv2d, Emit, EmitResult};
 use crate::ops;
 use crate::train::{
     checkpoint, files, load_run, named_vars, plane_tensor, planes_to_tensor, read_json,
     save_tensors, seeded_init, step_rng, tensor_plane, truncate_log, var_tensors, write_json, Adam,
     Latest,
 };
-use crate::{config::ModelConfig, fsutil};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cbem_export::{Dim, GraphBuilder};
@@ -140,69 +140,6 @@ pub struct CbemRunConfig {
     pub format: String,
 }
 
-/// 2-D hourglass: two stride-2 convolutions down (C -> 2C -> 4C), two transposed convolutions
-/// back up with 1x1 skips, as the core's 3-D [`crate::model::Hourglass`]; H and W must be
-/// multiples of 4.
-#[derive(Debug, Clone)]
-pub struct Hourglass2d {
-    down1: Act<Conv2d>,
-    conv2: Act<Conv2d>,
-    down3: Act<Conv2d>,
-    conv4: Act<Conv2d>,
-    up5: ConvTranspose2d,
-    redir2: Conv2d,
-    up6: ConvTranspose2d,
-    redir1: Conv2d,
-    alpha: f32,
-}
-
-impl Hourglass2d {
-    /// Builds an hourglass of width `c` under `vb`.
-    pub fn new(vb: VarBuilder, c: usize) -> candle_core::Result<Self> {
-        Ok(Hourglass2d {
-            down1: act(nn::conv2d(vb.pp("down1"), c, 2 * c, 3, 2)?),
-            conv2: act(nn::conv2d(vb.pp("conv2"), 2 * c, 2 * c, 3, 1)?),
-            down3: act(nn::conv2d(vb.pp("down3"), 2 * c, 4 * c, 3, 2)?),
-            conv4: act(nn::conv2d(vb.pp("conv4"), 4 * c, 4 * c, 3, 1)?),
-            up5: nn::conv_transpose2d(vb.pp("up5"), 4 * c, 2 * c)?,
-            redir2: nn::conv2d(vb.pp("redir2"), 2 * c, 2 * c, 1, 1)?,
-            up6: nn::conv_transpose2d(vb.pp("up6"), 2 * c, c)?,
-            redir1: nn::conv2d(vb.pp("redir1"), c, c, 1, 1)?,
-            alpha: ModelConfig::LEAKY,
-        })
-    }
-
-    /// [B, C, H, W] -> [B, C, H, W].
-    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let c2 = self.conv2.forward(&self.down1.forward(x)?)?;
-        let c4 = self.conv4.forward(&self.down3.forward(&c2)?)?;
-        let c5 = ops::leaky(
-            &(self.up5.forward(&c4)? + self.redir2.forward(&c2)?)?,
-            self.alpha,
-        )?;
-        ops::leaky(
-            &(self.up6.forward(&c5)? + self.redir1.forward(x)?)?,
-            self.alpha,
-        )
-    }
-
-    /// ONNX emission of [`Hourglass2d::forward`].
-    pub fn emit(&self, g: &mut GraphBuilder, x: &str) -> EmitResult {
-        let t = self.down1.emit(g, x)?;
-        let c2 = self.conv2.emit(g, &t)?;
-        let t = self.down3.emit(g, &c2)?;
-        let c4 = self.conv4.emit(g, &t)?;
-        let u5 = self.up5.emit(g, &c4)?;
-        let r2 = self.redir2.emit(g, &c2)?;
-        let s5 = g.add(&u5, &r2);
-        let c5 = g.leaky_relu(&s5, self.alpha);
-        let u6 = self.up6.emit(g, &c5)?;
-        let r1 = self.redir1.emit(g, x)?;
-        let s6 = g.add(&u6, &r1);
-        Ok(g.leaky_relu(&s6, self.alpha))
-    }
-}
-
 /// The CBEM network; weights under the VarBuilder paths "cbem.*".
 #[derive(Debug, Clone)]
 pub struct CbemModel {
@@ -210,7 +147,7 @@ pub struct CbemModel {
     enc_e: (Act<Conv2d>, Act<Conv2d>),
     enc_s: (Act<Conv2d>, Act<Conv2d>),
     fuse: Act<Conv2d>,
-    hourglasses: Vec<Hourglass2d>,
+    hourglasses: Vec<nn::Hourglass2d>,
     head: Conv2d,
 }
 
@@ -232,7 +169,7 @@ impl CbemModel {
             enc_s: enc("enc_sigma")?,
             fuse: act(nn::conv2d(vb.pp("fuse"), 2 * c, h, 3, 1)?),
             hourglasses: (0..cfg.hourglasses)
-                .map(|i| Hourglass2d::new(vb.pp(format!("hg{i}")), h))
+                .map(|i| nn::hourglass2d(vb.pp(format!("hg{i}")), h))
                 .collect::<candle_core::Result<_>>()?,
             head: nn::conv2d(vb.pp("head"), h, 1, 1, 1)?,
         })

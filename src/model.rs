@@ -2,7 +2,7 @@
 //! cost volume over the signed disparity range, 3-D aggregation and soft-argmin with uncertainty.
 
 use crate::config::{ModelConfig, RefineConfig};
-use crate::nn::{self, act, Act, Conv2d, Conv3d, ConvTranspose3d, Emit, EmitResult};
+use crate::nn::{self, act, Act, Conv2d, Conv3d, Emit, EmitResult};
 use crate::ops;
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -244,74 +244,12 @@ impl Aggregation {
     }
 }
 
-/// 3-D hourglass (SPEC §3): two stride-2 convolutions down (C -> 2C -> 4C), two transposed
-/// convolutions back up with 1x1x1 skips; D, H and W must be divisible by 4.
-#[derive(Debug, Clone)]
-pub struct Hourglass {
-    down1: Act<Conv3d>,
-    conv2: Act<Conv3d>,
-    down3: Act<Conv3d>,
-    conv4: Act<Conv3d>,
-    up5: ConvTranspose3d,
-    redir2: Conv3d,
-    up6: ConvTranspose3d,
-    redir1: Conv3d,
-    alpha: f32,
-}
-
-impl Hourglass {
-    /// Builds an hourglass of width `c` under `vb`.
-    pub fn new(vb: VarBuilder, c: usize) -> Result<Self> {
-        Ok(Hourglass {
-            down1: act(nn::conv3d_strided(vb.pp("down1"), c, 2 * c, 3, 2)?),
-            conv2: act(nn::conv3d(vb.pp("conv2"), 2 * c, 2 * c, 3)?),
-            down3: act(nn::conv3d_strided(vb.pp("down3"), 2 * c, 4 * c, 3, 2)?),
-            conv4: act(nn::conv3d(vb.pp("conv4"), 4 * c, 4 * c, 3)?),
-            up5: nn::conv_transpose3d(vb.pp("up5"), 4 * c, 2 * c)?,
-            redir2: nn::conv3d(vb.pp("redir2"), 2 * c, 2 * c, 1)?,
-            up6: nn::conv_transpose3d(vb.pp("up6"), 2 * c, c)?,
-            redir1: nn::conv3d(vb.pp("redir1"), c, c, 1)?,
-            alpha: ModelConfig::LEAKY,
-        })
-    }
-
-    /// [B, C, D, H, W] -> [B, C, D, H, W].
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let c2 = self.conv2.forward(&self.down1.forward(x)?)?;
-        let c4 = self.conv4.forward(&self.down3.forward(&c2)?)?;
-        let c5 = ops::leaky(
-            &(self.up5.forward(&c4)? + self.redir2.forward(&c2)?)?,
-            self.alpha,
-        )?;
-        ops::leaky(
-            &(self.up6.forward(&c5)? + self.redir1.forward(x)?)?,
-            self.alpha,
-        )
-    }
-
-    /// ONNX emission of [`Hourglass::forward`].
-    pub fn emit(&self, g: &mut GraphBuilder, x: &str) -> EmitResult {
-        let t = self.down1.emit(g, x)?;
-        let c2 = self.conv2.emit(g, &t)?;
-        let t = self.down3.emit(g, &c2)?;
-        let c4 = self.conv4.emit(g, &t)?;
-        let u5 = self.up5.emit(g, &c4)?;
-        let r2 = self.redir2.emit(g, &c2)?;
-        let s5 = g.add(&u5, &r2);
-        let c5 = g.leaky_relu(&s5, self.alpha);
-        let u6 = self.up6.emit(g, &c5)?;
-        let r1 = self.redir1.emit(g, x)?;
-        let s6 = g.add(&u6, &r1);
-        Ok(g.leaky_relu(&s6, self.alpha))
-    }
-}
-
 /// Aggregation of a refinement stage: conv3d + residual block, hourglasses, head.
 #[derive(Debug, Clone)]
 pub struct RefineAggregation {
     stem: Act<Conv3d>,
     res: (Act<Conv3d>, Conv3d),
-    hourglasses: Vec<Hourglass>,
+    hourglasses: Vec<nn::Hourglass3d>,
     head: (Act<Conv3d>, Conv3d),
     alpha: f32,
 }
@@ -327,7 +265,7 @@ impl RefineAggregation {
                 nn::conv3d(vb.pp("res0.b"), a, a, 3)?,
             ),
             hourglasses: (0..rc.hourglasses)
-                .map(|i| Hourglass::new(vb.pp(format!("hg{i}")), a))
+                .map(|i| nn::hourglass3d(vb.pp(format!("hg{i}")), a))
                 .collect::<Result<_>>()?,
             head: (
                 act(nn::conv3d(vb.pp("head0"), a, a, 3)?),

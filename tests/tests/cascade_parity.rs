@@ -7,10 +7,12 @@
 //! every op along the way is continuous (the floor of the linear warp included), so differences
 //! stay at the 1e-5 level while a wrong index, sign or padding shows up as >= 1e-2 px.
 
+use candle_core::Module;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cbem::config::{ModelConfig, RefineConfig};
-use cbem::model::{Hourglass, RefineAggregation};
+use cbem::model::RefineAggregation;
+use cbem::nn::{hourglass3d, Emit};
 use cbem::ops;
 use cbem::train::{load_run, plane_tensor, seeded_init, tensor_plane};
 use cbem_export::{Dim, GraphBuilder};
@@ -111,7 +113,7 @@ fn new_layers_match_onnxruntime() {
     // hourglass (stride-2 conv3d, transposed conv3d, skips)
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-    let hg = Hourglass::new(vb.pp("hg"), 4).unwrap();
+    let hg = hourglass3d(vb.pp("hg"), 4).unwrap();
     seeded_init(&vm, 3).unwrap();
     let x = Tensor::randn(0f32, 1., (1, 4, 8, 8, 12), &dev).unwrap();
     let want = hg.forward(&x).unwrap();
