@@ -80,8 +80,9 @@ pub struct InferArgs {
     /// multiple of 16), -999 where invalid (GDAL_NODATA), the left view's GeoTIFF tags.
     #[arg(long, value_name = "DISP.tif")]
     pub out: PathBuf,
-    /// Error score: float32 TIFF of the model's sigma (predicted uncertainty in px; higher means
-    /// less trustworthy) until a CBEM graph is available.
+    /// Error score, float32 TIFF, higher = less trustworthy: CBEM's probability that the
+    /// disparity is off by more than 1 px when the model folder has a CBEM graph (cbem.onnx),
+    /// else the core's sigma (predicted uncertainty in px).
     #[arg(long, value_name = "SCORE.tif")]
     pub score: Option<PathBuf>,
     /// Right-view disparity, float32 TIFF in SPEC §2's convention for the right view (its pixel x
@@ -416,6 +417,11 @@ pub fn eval(
         sparsification: sparsification(&all_score, &all_pred, &all_gt, dmin, dmax),
     };
     if let Some(path) = &a.report {
+        let what = if engine.has_cbem() {
+            "CBEM error probability; AUROC against |d - gt| > 1 px"
+        } else {
+            "model sigma (predicted uncertainty); AUROC against |d - gt| > 1 px"
+        };
         let doc = serde_json::json!({
             "model": dir,
             "data": a.data,
@@ -423,7 +429,7 @@ pub fn eval(
             "range": [dmin, dmax],
             "metrics": &metrics,
             "score": {
-                "what": "model sigma (predicted uncertainty); AUROC against |d - gt| > 1 px",
+                "what": what,
                 "pooled": pooled_score,
                 "per_image": per_image_score,
             },

@@ -61,6 +61,54 @@ pub struct Engine {
     manifest: Manifest,
     session: Session,
     has_stats: bool,
+    cbem: Option<Session>,
+}
+
+/// Inputs of a model's CBEM graph (`model.json`'s `cbem` entry): the two views as the core sees
+/// them and the core's two outputs.
+pub const CBEM_INPUTS: [&str; 4] = ["left", "right", "disparity", "sigma"];
+/// The CBEM graph's output: the probability that a pixel's disparity is off by more than 1 px.
+pub const CBEM_OUTPUT: &str = "score";
+
+/// One onnxruntime session with the runner's settings: full graph optimisation, `threads`
+/// intra-op threads, one inter-op thread.
+fn build_session(
+    env: &ort::environment::Environment,
+    dir: &Path,
+    file: &Path,
+    name: &str,
+    threads: usize,
+) -> Result<Session> {
+    let ctx = || format!("model {}: building the onnxruntime session", dir.display());
+    Session::builder(env)
+        .and_then(|b| {
+            b.with_optimization_level(GraphOptimizationLevel::Level3)
+                .map_err(ort::Error::<()>::from)
+        })
+        .and_then(|b| {
+            b.with_intra_threads(threads)
+                .map_err(ort::Error::<()>::from)
+        })
+        .and_then(|b| b.with_inter_threads(1).map_err(ort::Error::<()>::from))
+        .map_err(|e| Error::ort(ctx(), e))?
+        .commit_from_file(file)
+        .map_err(|e| Error::ort(format!("model {}: loading {name}", dir.display()), e))
+}
+
+/// Checks a listed graph file's sha256 against model.json.
+fn check_sha(dir: &Path, entry: &cbem::manifest::FileEntry) -> Result<PathBuf> {
+    let path = dir.join(&entry.file);
+    let got = cbem::manifest::sha256_file(&path)?;
+    if got != entry.sha256 {
+        return Err(Error::model(
+            dir,
+            format!(
+                "{}: sha256 {got} does not match model.json ({})",
+                entry.file, entry.sha256
+            ),
+        ));
+    }
+    Ok(path)
 }
 
 impl Engine {
@@ -72,38 +120,10 @@ impl Engine {
         }
         // The manifest's own errors already name the folder or file concerned.
         let manifest = Manifest::load(dir)?;
-        // Only the core graph is hashed: it is the one file the runner reads, and the candle
+        // Only the graphs are hashed: they are the files the runner reads, and the candle
         // weights that `Manifest::verify` would also hash can be hundreds of MB.
-        let core = dir.join(&manifest.core.file);
-        let got = cbem::manifest::sha256_file(&core)?;
-        if got != manifest.core.sha256 {
-            return Err(Error::model(
-                dir,
-                format!(
-                    "{}: sha256 {got} does not match model.json ({})",
-                    manifest.core.file, manifest.core.sha256
-                ),
-            ));
-        }
-        let ctx = || format!("model {}: building the onnxruntime session", dir.display());
-        let session = Session::builder(env)
-            .and_then(|b| {
-                b.with_optimization_level(GraphOptimizationLevel::Level3)
-                    .map_err(ort::Error::<()>::from)
-            })
-            .and_then(|b| {
-                b.with_intra_threads(threads)
-                    .map_err(ort::Error::<()>::from)
-            })
-            .and_then(|b| b.with_inter_threads(1).map_err(ort::Error::<()>::from))
-            .map_err(|e| Error::ort(ctx(), e))?
-            .commit_from_file(&core)
-            .map_err(|e| {
-                Error::ort(
-                    format!("model {}: loading {}", dir.display(), manifest.core.file),
-                    e,
-                )
-            })?;
+        let core = check_sha(dir, &manifest.core)?;
+        let session = build_session(env, dir, &core, &manifest.core.file, threads)?;
         // onnxruntime lists an initializer that is also a graph input among the overridable
         // initializers, not the inputs; both places are looked at so that either listing works.
         let stats_types: Vec<(String, ValueType)> = session
@@ -135,12 +155,38 @@ impl Engine {
             session.outputs().iter().map(|o| (o.name(), o.dtype())),
             &OUTPUTS,
         )?;
+        let cbem = match &manifest.cbem {
+            None => None,
+            Some(entry) => {
+                let file = check_sha(dir, entry)?;
+                let cb = build_session(env, dir, &file, &entry.file, threads)?;
+                check_outlets(
+                    dir,
+                    "CBEM input",
+                    cb.inputs().iter().map(|o| (o.name(), o.dtype())),
+                    &CBEM_INPUTS,
+                )?;
+                check_outlets(
+                    dir,
+                    "CBEM output",
+                    cb.outputs().iter().map(|o| (o.name(), o.dtype())),
+                    &[CBEM_OUTPUT],
+                )?;
+                Some(cb)
+            }
+        };
         Ok(Engine {
             dir: dir.to_path_buf(),
             manifest,
             session,
             has_stats,
+            cbem,
         })
+    }
+
+    /// Whether the model has a CBEM graph, so the error score is CBEM's rather than sigma.
+    pub fn has_cbem(&self) -> bool {
+        self.cbem.is_some()
     }
 
     /// Whether the graph takes [`STATS_INPUTS`], i.e. whether [`Engine::run_with_stats`] can
@@ -159,8 +205,10 @@ impl Engine {
         &self.dir
     }
 
-    /// Runs the core graph on one pair of intensity planes and returns (disparity, sigma), both the
-    /// size of the input, disparity signed in pixels of the left view.
+    /// Runs the core graph on one pair of intensity planes and returns (disparity, error score),
+    /// both the size of the input, disparity signed in pixels of the left view. The score is the
+    /// CBEM graph's probability of an error > 1 px when the model has one (see
+    /// [`Engine::has_cbem`]), else the core's sigma in pixels.
     pub fn run(&mut self, left: &Plane, right: &Plane) -> Result<(Plane, Plane)> {
         self.run_with_stats(left, right, None)
     }
@@ -248,7 +296,50 @@ impl Engine {
         };
         let disparity = extract(OUTPUTS[0])?;
         let sigma = extract(OUTPUTS[1])?;
-        Ok((disparity, sigma))
+        drop(outputs);
+        let Some(cb) = self.cbem.as_mut() else {
+            return Ok((disparity, sigma));
+        };
+        fn tensor<'a>(p: &'a Plane, shape: [usize; 4]) -> Result<TensorRef<'a, f32>> {
+            TensorRef::from_array_view((shape, p.data.as_slice()))
+                .map_err(|e| Error::ort("preparing a CBEM input", e))
+        }
+        let inputs = ort::inputs![
+            "left" => tensor(left, shape)?,
+            "right" => tensor(right, shape)?,
+            "disparity" => tensor(&disparity, shape)?,
+            "sigma" => tensor(&sigma, shape)?,
+        ];
+        let out = cb.run(inputs).map_err(|e| {
+            Error::ort(
+                format!("model {}: running the CBEM graph on {w}x{h}", dir.display()),
+                e,
+            )
+        })?;
+        let value = out
+            .get(CBEM_OUTPUT)
+            .ok_or_else(|| Error::model(&dir, "CBEM graph returned no output \"score\""))?;
+        let arr = value.try_extract_array::<f32>().map_err(|e| {
+            Error::ort(
+                format!("model {}: reading the CBEM score", dir.display()),
+                e,
+            )
+        })?;
+        if arr.shape() != shape {
+            return Err(Error::model(
+                &dir,
+                format!(
+                    "CBEM score has shape {:?}, the contract wants {shape:?}",
+                    arr.shape()
+                ),
+            ));
+        }
+        let score = Plane {
+            width: w,
+            height: h,
+            data: arr.iter().copied().collect(),
+        };
+        Ok((disparity, score))
     }
 }
 

@@ -66,7 +66,8 @@ pub struct Job {
     pub right: PathBuf,
     /// Disparity output.
     pub out: PathBuf,
-    /// Error-score output (the model's sigma until a CBEM graph exists).
+    /// Error-score output: CBEM's probability of an error > 1 px when the model has a CBEM graph,
+    /// else the model's sigma in pixels.
     pub score: Option<PathBuf>,
     /// Right-view disparity output.
     pub right_out: Option<PathBuf>,

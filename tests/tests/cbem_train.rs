@@ -116,6 +116,16 @@ fn cbem_trains_resumes_exports_and_matches_its_graph() {
     let (max, _) = abs_diff(&want, &got);
     assert!(max <= 1e-5, "exported CBEM differs from candle by {max}");
 
+    // the runner's engine returns CBEM's score (not sigma) for a folder with a CBEM graph: the
+    // same as candle's score up to the core's own candle/onnxruntime difference (~1e-5 px)
+    let mut engine = cbem_runner::model::Engine::load(env, &model_dir, 1).unwrap();
+    assert!(engine.has_cbem());
+    let (pl, pr) = textured_pair(77, 50, 2.0);
+    let (_, score) = engine.run(&pl, &pr).unwrap();
+    assert!(score.data.iter().all(|&v| v > 0.0 && v < 1.0));
+    let (max, _) = abs_diff(&want, &score.data);
+    assert!(max <= 1e-3, "engine score differs from candle by {max}");
+
     // a model folder of another core is refused, and left as it was
     let (other, other_dir) = (t.join("other"), t.join("other_model"));
     write_untrained_run(&other, "tiny", 8).unwrap();
