@@ -78,7 +78,8 @@ impl FeatureNet {
         })
     }
 
-    /// Features of every stage, coarse to fine: stage 1 at 1/8 as [`FeatureNet::forward`], then
+    /// Features of every stage, coarse to fine: stage 1 at 1/8 (linear, unit-norm correlation features, so
+    /// that correlation measures similarity rather than brightness from the first step on), then
     /// one pair per decoder level (1/4, 1/2).
     pub fn forward_levels(&self, x: &Tensor) -> Result<Vec<StageFeatures>> {
         let mut skips = Vec::new();
@@ -136,42 +137,6 @@ impl FeatureNet {
             out.push((gn, cc));
         }
         Ok(out)
-    }
-
-    /// Standardised image [B, 1, H, W] -> (group-correlation features, concatenation features)
-    /// at 1/8. The correlation features are linear and unit-norm per pixel, so that correlation
-    /// measures similarity rather than brightness from the first step on.
-    pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        let mut skips = Vec::new();
-        let mut h = x.clone();
-        for (down, conv) in &self.enc {
-            h = conv.forward(&down.forward(&h)?)?;
-            skips.push(h.clone());
-        }
-        let u = self.up16.forward(&nn::upsample2(&skips[3])?)?;
-        let f8 = self.fuse8.forward(&Tensor::cat(&[&u, &skips[2]], 1)?)?;
-        let g = ops::l2_normalize(&self.gwc.forward(&f8)?)?;
-        let cc = self.concat.forward(&f8)?;
-        Ok((g, cc))
-    }
-
-    /// ONNX emission of [`FeatureNet::forward`].
-    pub fn emit(&self, g: &mut GraphBuilder, x: &str) -> cbem_export::Result<(String, String)> {
-        let mut skips = Vec::new();
-        let mut h = x.to_string();
-        for (down, conv) in &self.enc {
-            let d = down.emit(g, &h)?;
-            h = conv.emit(g, &d)?;
-            skips.push(h.clone());
-        }
-        let up = nn::emit_upsample2(g, &skips[3]);
-        let u = self.up16.emit(g, &up)?;
-        let cat = g.concat(&[&u, &skips[2]], 1);
-        let f8 = self.fuse8.emit(g, &cat)?;
-        let gw = self.gwc.emit(g, &f8)?;
-        let gn = ops::emit_l2_normalize(g, &gw);
-        let cc = self.concat.emit(g, &f8)?;
-        Ok((gn, cc))
     }
 }
 

@@ -666,6 +666,16 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
+    /// Largest absolute element of an f32 tensor.
+    fn max_abs(t: Tensor) -> f32 {
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     /// Evaluates `emit_standardize` and `emit_standardize_with` side by side (candle-onnx) with
     /// the stats input left at its default or, as an initializer, set to `stats`.
     fn eval_standardize_graphs(x: &Tensor, stats: [f32; 3]) -> (Vec<f32>, Vec<f32>) {
@@ -817,14 +827,7 @@ mod tests {
             let want = x.conv2d(&wt, pad, stride, 1, 1).unwrap();
             let got = conv2d(&x, &wt, None, stride, pad).unwrap();
             assert_eq!(got.dims(), want.dims());
-            let diff = (got - want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = max_abs((got - want).unwrap());
             // sums of 45 unit-normal products: 1e-4 absolute is ~1e-6 relative
             assert!(diff < 1e-4, "stride {stride} k {k}: {diff}");
         }
@@ -891,14 +894,7 @@ mod tests {
         let w = Tensor::randn(0f32, 1., (3, 4, 3, 3, 3), &dev).unwrap();
         let a = conv3d_stacked(&x, &w, 1).unwrap();
         let b = cbem_kernels::conv3d(&x, &w, None, cbem_kernels::Conv3dParams::new(1, 1)).unwrap();
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs((a - b).unwrap());
         assert!(diff < 1e-4, "{diff}");
     }
 
@@ -1029,13 +1025,7 @@ mod tests {
         let a = warp_features(&f, &d).unwrap().squeeze(2).unwrap();
         let (b, inside) = warp_x(&f, &d).unwrap();
         // warp_x clamps at the border, warp_features zero-pads: compare inside the image
-        let diff = ((a - b).unwrap().broadcast_mul(&inside).unwrap())
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs((a - b).unwrap().broadcast_mul(&inside).unwrap());
         assert!(diff < 1e-6, "{diff}");
     }
 
