@@ -29,6 +29,11 @@ pub struct ModelConfig {
     /// The refinement stages, coarse to fine (1/4, then 1/2): `stages - 1` entries.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub refine: Vec<RefineConfig>,
+    /// Width of the full-resolution refinement after the last stage (a 2-D hourglass over the
+    /// upsampled disparity and the left image that adds a residual), or absent for none. Absent in
+    /// older configuration files and not written when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub full_refine: Option<usize>,
 }
 
 fn one() -> usize {
@@ -113,6 +118,7 @@ impl ModelConfig {
                 dmax: 32.0,
                 stages: 1,
                 refine: vec![],
+                full_refine: None,
             },
             "small1" => ModelConfig {
                 preset: name.into(),
@@ -124,6 +130,7 @@ impl ModelConfig {
                 dmax: 64.0,
                 stages: 1,
                 refine: vec![],
+                full_refine: None,
             },
             "paper1" => ModelConfig {
                 preset: name.into(),
@@ -136,6 +143,7 @@ impl ModelConfig {
                 dmax: 128.0,
                 stages: 1,
                 refine: vec![],
+                full_refine: None,
             },
             other => {
                 return Err(Error::Invalid(format!(
@@ -221,6 +229,11 @@ impl ModelConfig {
                     r.hypotheses
                 )));
             }
+        }
+        if self.full_refine == Some(0) {
+            return Err(Error::Invalid(
+                "full_refine must be a positive width (or absent)".into(),
+            ));
         }
         Ok(())
     }

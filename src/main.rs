@@ -24,6 +24,8 @@ struct Cli {
     cmd: Cmd,
 }
 
+// parsed once per process, so the size of the largest variant does not matter
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Cmd {
     /// Generate VHR-like rectified pairs with exact ground truth, in US3D layout.
@@ -89,6 +91,17 @@ enum Cmd {
         /// Stop at the first checkpoint once this many steps are done (continue with --resume).
         #[arg(long)]
         stop_after: Option<usize>,
+        /// Add the full-resolution refinement of this width after the last stage (a new run
+        /// only; with --init from a core without it, the refinement starts as the identity).
+        #[arg(long)]
+        full_refine: Option<usize>,
+        /// Override the smoothness weight of the unsupervised loss.
+        #[arg(long)]
+        w_smooth: Option<f32>,
+        /// Override the step from which the forward-backward occlusion mask applies (0 for a run
+        /// started with --init from a trained core).
+        #[arg(long)]
+        occlusion_from: Option<usize>,
         /// Hide the progress bar.
         #[arg(long)]
         quiet: bool,
@@ -339,6 +352,9 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             dmax,
             stop_after,
+            full_refine,
+            w_smooth,
+            occlusion_from,
             quiet,
             supervised,
             init,
@@ -359,10 +375,24 @@ fn run(cli: Cli) -> Result<()> {
                 if let Some(d) = dmax {
                     model.dmax = d;
                 }
+                let mut train = TrainConfig::preset(&preset)?;
+                if full_refine.is_some() {
+                    model.full_refine = full_refine;
+                    // the refined output is one more stage: it gets the finest stage's weight
+                    // and consistency threshold
+                    let n = model.stages + 1;
+                    for v in [&mut train.loss.stage_weights, &mut train.loss.occ_tau] {
+                        if let Some(&last) = v.last() {
+                            while v.len() < n {
+                                v.push(last);
+                            }
+                        }
+                    }
+                }
                 model.validate()?;
                 RunConfig {
                     model,
-                    train: TrainConfig::preset(&preset)?,
+                    train,
                     data: data.clone(),
                     format: format.clone(),
                 }
@@ -386,6 +416,12 @@ fn run(cli: Cli) -> Result<()> {
             if let Some(v) = seed {
                 tc.seed = v;
             }
+            if let Some(v) = w_smooth {
+                tc.loss.w_sm = v;
+            }
+            if let Some(v) = occlusion_from {
+                tc.loss.occlusion_from = v;
+            }
             if supervised {
                 tc.supervised = true;
             }
@@ -394,6 +430,7 @@ fn run(cli: Cli) -> Result<()> {
             }
             // a bad data folder must not leave a run folder behind
             list_pairs(&rc.data, rc.format.parse::<Format>()?)?;
+            let created = !out.exists();
             std::fs::create_dir_all(&out)
                 .with_context(|| format!("cannot create {}", out.display()))?;
             if let Some(stages) = stages {
@@ -468,7 +505,17 @@ fn run(cli: Cli) -> Result<()> {
                 progress: !quiet,
                 stop_at: stop_after,
             };
-            let sum = cbem::train::train(&rc, &opts)?;
+            let sum = match cbem::train::train(&rc, &opts) {
+                Ok(s) => s,
+                Err(e) => {
+                    // a run that failed before its first checkpoint (an undecodable pair, say)
+                    // leaves nothing behind
+                    if created && !out.join(cbem::train::files::LATEST).exists() {
+                        let _ = std::fs::remove_dir_all(&out);
+                    }
+                    return Err(e.into());
+                }
+            };
             let state = if sum.finished {
                 "finished"
             } else {

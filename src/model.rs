@@ -2,7 +2,9 @@
 //! cost volume over the signed disparity range, 3-D aggregation and soft-argmin with uncertainty.
 
 use crate::config::{ModelConfig, RefineConfig};
-use crate::nn::{self, act, Act, Conv2d, Conv3d, Emit, EmitResult};
+use crate::nn::{
+    self, act, conv2d, conv2d_zero, hourglass2d, Act, Conv2d, Conv3d, Emit, EmitResult, Hourglass2d,
+};
 use crate::ops;
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -396,6 +398,51 @@ impl RefineStage {
     }
 }
 
+/// Weights that start at zero rather than Kaiming-normal (see [`FullRefine`]).
+pub const ZERO_INIT: &[&str] = &["full.head.weight"];
+
+/// Full-resolution refinement after the last stage: the cascade ends at 1/2 and its bilinear
+/// upsampling cannot put a depth edge on the image edge, so a 2-D hourglass over the upsampled
+/// disparity (divided by dmax) and the standardised left image adds a residual in pixels. Its head
+/// starts at zero, so a core trained without it keeps its output when the refinement is added.
+#[derive(Debug, Clone)]
+pub struct FullRefine {
+    stem: Act<Conv2d>,
+    hg: Hourglass2d,
+    head: Conv2d,
+    dmax: f32,
+}
+
+impl FullRefine {
+    /// Builds the refinement of width `c` under `vb` ("stem", "hg", "head").
+    pub fn new(vb: VarBuilder, c: usize, dmax: f32) -> Result<Self> {
+        Ok(FullRefine {
+            stem: act(conv2d(vb.pp("stem"), 2, c, 3, 1)?),
+            hg: hourglass2d(vb.pp("hg"), c)?,
+            head: conv2d_zero(vb.pp("head"), c, 1, 3)?,
+            dmax,
+        })
+    }
+
+    /// Disparity [B, 1, H, W] in pixels and the standardised left view [B, 1, H, W] (H, W
+    /// multiples of 4) -> the refined disparity.
+    pub fn forward(&self, disp: &Tensor, left: &Tensor) -> Result<Tensor> {
+        let x = Tensor::cat(&[&(disp / self.dmax as f64)?, left], 1)?;
+        let h = self.hg.forward(&self.stem.forward(&x)?)?;
+        disp + self.head.forward(&h)?
+    }
+
+    /// ONNX emission of [`FullRefine::forward`].
+    pub fn emit(&self, g: &mut GraphBuilder, disp: &str, left: &str) -> EmitResult {
+        let dn = g.mul_scalar(disp, 1.0 / self.dmax);
+        let x = g.concat(&[&dn, left], 1);
+        let t = self.stem.emit(g, &x)?;
+        let t = self.hg.emit(g, &t)?;
+        let r = self.head.emit(g, &t)?;
+        Ok(g.add(disp, &r))
+    }
+}
+
 /// One stage's output, brought to input resolution.
 #[derive(Debug, Clone)]
 pub struct StageOutput {
@@ -428,6 +475,7 @@ pub struct CoreModel {
     feat: FeatureNet,
     agg: Aggregation,
     refine: Vec<RefineStage>,
+    full: Option<FullRefine>,
 }
 
 impl CoreModel {
@@ -445,11 +493,16 @@ impl CoreModel {
             .enumerate()
             .map(|(i, rc)| RefineStage::new(vb.clone(), i + 2, scales[i + 1], rc, cfg.dmax))
             .collect::<Result<_>>()?;
+        let full = match cfg.full_refine {
+            Some(c) => Some(FullRefine::new(vb.pp("full"), c, cfg.dmax)?),
+            None => None,
+        };
         Ok(CoreModel {
             cfg: cfg.clone(),
             feat,
             agg,
             refine,
+            full,
         })
     }
 
@@ -520,6 +573,17 @@ impl CoreModel {
         for (i, st) in self.refine.iter().enumerate() {
             (d, sigma) = st.forward(&fl[i + 1], &fr[i + 1], &d, &sigma)?;
             stages.push(full(&d, &sigma, f >> (i + 1))?);
+        }
+        if let Some(fr) = &self.full {
+            let f = f >> self.refine.len();
+            let up = ops::upsample_bilinear(&(&d * f as f64)?, f)?;
+            let disp = fr.forward(&up, &l)?.narrow(2, 0, h)?.narrow(3, 0, w)?;
+            let sigma = stages.last().expect("at least stage 1").sigma.clone();
+            stages.push(StageOutput {
+                scale: 1,
+                disp,
+                sigma,
+            });
         }
         let last = stages.last().expect("at least stage 1").clone();
         Ok(CoreOutput {
@@ -593,7 +657,14 @@ impl CoreModel {
         }
         g.push_scope("head");
         let dc = g.mul_scalar(&d, f as f32);
-        let du = ops::emit_upsample_bilinear(&mut g, &dc, f);
+        let mut du = ops::emit_upsample_bilinear(&mut g, &dc, f);
+        g.pop_scope();
+        if let Some(fr) = &self.full {
+            g.push_scope("full");
+            du = fr.emit(&mut g, &du, &l)?;
+            g.pop_scope();
+        }
+        g.push_scope("head");
         let disp = ops::emit_crop_like(&mut g, &du, &left);
         let su = ops::emit_upsample_bilinear(&mut g, &sigma, f);
         let su = g.mul_scalar(&su, f as f32);
@@ -664,6 +735,40 @@ mod tests {
         ] {
             assert!(names.iter().any(|x| x == n), "{n} missing: {names:?}");
         }
+    }
+
+    #[test]
+    fn full_refinement_starts_as_the_identity() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let mut cfg = ModelConfig::preset("tiny3").unwrap();
+        cfg.full_refine = Some(4);
+        let m = CoreModel::new(vb, &cfg).unwrap();
+        crate::train::seeded_init(&vm, 3).unwrap();
+        let l = Tensor::rand(0f32, 1., (1, 1, 40, 52), &dev).unwrap();
+        let r = Tensor::rand(0f32, 1., (1, 1, 40, 52), &dev).unwrap();
+        let o = m.forward(&l, &r).unwrap();
+        assert_eq!(o.stages.len(), 4);
+        assert_eq!(o.stages[3].scale, 1);
+        let diff = (&o.disp - &o.stages[2].disp)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(diff, 0.0);
+        let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+        for n in [
+            "full.stem.weight",
+            "full.hg.down1.weight",
+            "full.head.weight",
+        ] {
+            assert!(names.iter().any(|x| x == n), "{n} missing: {names:?}");
+        }
+        assert!(ZERO_INIT.iter().all(|z| names.iter().any(|n| n == z)));
     }
 
     #[test]

@@ -34,6 +34,20 @@ pub fn conv2d(vb: VarBuilder, cin: usize, cout: usize, k: usize, stride: usize) 
     })
 }
 
+/// Builds a [`Conv2d`] (stride 1) whose weights start at zero: the head of a residual branch that
+/// must leave its input unchanged until trained.
+pub fn conv2d_zero(vb: VarBuilder, cin: usize, cout: usize, k: usize) -> Result<Conv2d> {
+    let w = vb.get_with_hints((cout, cin, k, k), "weight", Init::Const(0.0))?;
+    let b = vb.get_with_hints(cout, "bias", Init::Const(0.0))?;
+    Ok(Conv2d {
+        w,
+        b,
+        stride: 1,
+        pad: k / 2,
+        path: vb.prefix(),
+    })
+}
+
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         ops::conv2d(x, &self.w, Some(&self.b), self.stride, self.pad)

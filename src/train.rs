@@ -116,20 +116,21 @@ pub fn seeded_init(vm: &VarMap, seed: u64) -> Result<()> {
     for (name, var) in named_vars(vm) {
         let shape = var.shape().clone();
         let n = shape.elem_count();
-        let data: Vec<f32> = if name.ends_with(".weight") {
-            let fan_in = (n / shape.dims()[0]).max(1) as f32;
-            let std = (2.0 / fan_in).sqrt();
-            (0..n)
-                .map(|_| {
-                    // Box-Muller
-                    let u1: f32 = rng.random::<f32>().max(1e-12);
-                    let u2: f32 = rng.random::<f32>();
-                    std * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f32::consts::PI * u2).cos()
-                })
-                .collect()
-        } else {
-            vec![0.0; n]
-        };
+        let data: Vec<f32> =
+            if name.ends_with(".weight") && !crate::model::ZERO_INIT.contains(&name.as_str()) {
+                let fan_in = (n / shape.dims()[0]).max(1) as f32;
+                let std = (2.0 / fan_in).sqrt();
+                (0..n)
+                    .map(|_| {
+                        // Box-Muller
+                        let u1: f32 = rng.random::<f32>().max(1e-12);
+                        let u2: f32 = rng.random::<f32>();
+                        std * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f32::consts::PI * u2).cos()
+                    })
+                    .collect()
+            } else {
+                vec![0.0; n]
+            };
         var.set(&Tensor::from_vec(data, shape, var.device())?)?;
     }
     Ok(())
@@ -555,14 +556,25 @@ pub fn train(rc: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         match &tc.init_from {
             Some(init) => {
                 let (irc, ivm, _) = load_run(init)?;
-                if irc.model != rc.model {
+                // A core trained without the full-resolution refinement may seed one with it:
+                // the shared weights are copied and the refinement starts as the identity.
+                let mut base = rc.model.clone();
+                if irc.model.full_refine.is_none() {
+                    base.full_refine = None;
+                }
+                if irc.model != base {
                     return Err(Error::Invalid(format!(
                         "{}: its model configuration differs from this run's",
                         init.display()
                     )));
                 }
-                for ((_, dst), (_, src)) in named_vars(&vm).iter().zip(named_vars(&ivm)) {
-                    dst.set(src.as_tensor())?;
+                seeded_init(&vm, tc.seed)?;
+                let src: std::collections::HashMap<String, Var> =
+                    named_vars(&ivm).into_iter().collect();
+                for (name, dst) in named_vars(&vm) {
+                    if let Some(s) = src.get(&name) {
+                        dst.set(s.as_tensor())?;
+                    }
                 }
             }
             None => seeded_init(&vm, tc.seed)?,

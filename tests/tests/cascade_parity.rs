@@ -175,3 +175,76 @@ fn exported_cascade_matches_candle_on_two_sizes() {
         assert!(smax <= CASCADE_TOL, "{w}x{h}: sigma max abs diff {smax}");
     }
 }
+
+/// The full-resolution refinement on top of the tiny cascade, with its zero-initialised head set to
+/// random weights so that it changes the output: the exported graph must still match candle to
+/// the cascade tolerance, and the refinement must move the disparity (else the test is vacuous).
+#[test]
+fn exported_cascade_with_full_refinement_matches_candle() {
+    use cbem::config::TrainConfig;
+    use cbem::train::{build_model, files, named_vars, save_tensors, RunConfig};
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let out = tmp.path().join("model");
+    std::fs::create_dir_all(&run).unwrap();
+    let mut model_cfg = ModelConfig::preset("tiny3").unwrap();
+    model_cfg.full_refine = Some(8);
+    let rc = RunConfig {
+        model: model_cfg,
+        train: TrainConfig::preset("tiny3").unwrap(),
+        data: "none".into(),
+        format: "us3d".into(),
+    };
+    let (vm, _) = build_model(&rc.model).unwrap();
+    seeded_init(&vm, 7).unwrap();
+    let vars: std::collections::HashMap<_, _> = named_vars(&vm).into_iter().collect();
+    let head = &vars["full.head.weight"];
+    let zero: f32 = head
+        .as_tensor()
+        .abs()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert_eq!(zero, 0.0, "the refinement head must start at zero");
+    head.set(&(Tensor::randn(0f32, 1., head.shape(), &Device::Cpu).unwrap() * 0.05).unwrap())
+        .unwrap();
+    std::fs::write(
+        run.join(files::CONFIG),
+        serde_json::to_string_pretty(&rc).unwrap(),
+    )
+    .unwrap();
+    let t: std::collections::HashMap<_, _> = vars
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    save_tensors(&run.join(files::WEIGHTS), &t).unwrap();
+    cbem::exporter::export_run(&run, &out, "tiny3-full").unwrap();
+    let (_, _, model) = load_run(&run).unwrap();
+    let env = cbem_tests::ort_env();
+    let mut engine = Engine::load(env, &out, 2).unwrap();
+    let dev = Device::Cpu;
+    for (w, h, shift) in [(96usize, 64usize, 5.0f32), (77, 45, -6.0)] {
+        let (l, r) = textured_pair(w, h, shift);
+        let o = model
+            .forward(
+                &plane_tensor(&l, &dev).unwrap(),
+                &plane_tensor(&r, &dev).unwrap(),
+            )
+            .unwrap();
+        assert_eq!(o.stages.len(), 4);
+        assert_eq!(o.stages[3].scale, 1);
+        let cd = tensor_plane(&o.disp).unwrap().data;
+        let before = tensor_plane(&o.stages[2].disp).unwrap().data;
+        let (moved, _) = abs_diff(&cd, &before);
+        let (od, _) = engine.run(&l, &r).unwrap();
+        let (dmax, dmean) = abs_diff(&cd, &od.data);
+        eprintln!("cascade + full refinement {w}x{h}: disparity max {dmax:.2e} mean {dmean:.2e}; refinement moved it by up to {moved:.3} px");
+        assert!(moved > 1e-2, "{w}x{h}: the refinement changed nothing");
+        assert!(
+            dmax <= CASCADE_TOL,
+            "{w}x{h}: disparity max abs diff {dmax}"
+        );
+    }
+}

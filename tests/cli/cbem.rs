@@ -1,0 +1,190 @@
+//! Bad-input tests of the `cbem` binary (training side): each failure mode must give one `error:`
+//! line naming the problem, exit code 1, no panic, and no run or model folder left behind.
+//!
+//! This file belongs to the root package (`[[test]] cli` in the root Cargo.toml), not to
+//! `cbem-tests`: only the package that defines a binary gets `CARGO_BIN_EXE_*` for it.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn cbem(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_cbem"))
+        .args(args)
+        .output()
+        .expect("cannot start cbem")
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 temp path")
+}
+
+/// Asserts a clean failure: exit code 1, a single `error:` line containing `needle`, no panic.
+fn assert_fails(o: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "stderr: {err}");
+    assert!(!err.contains("panicked"), "panic: {err}");
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "want one line, got: {err}");
+    assert!(lines[0].starts_with("error: "), "{err}");
+    assert!(lines[0].contains(needle), "{needle:?} not in {err}");
+}
+
+/// Two 64x64 synthetic pairs in US3D layout, written by `cbem synth`.
+fn synth(dir: &Path) {
+    let o = cbem(&["synth", "--out", s(dir), "--pairs", "2", "--size", "64"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn missing_data_folder_is_one_line_and_leaves_no_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let data = tmp.path().join("nowhere");
+    let o = cbem(&[
+        "train",
+        "--data",
+        s(&data),
+        "--preset",
+        "tiny",
+        "--out",
+        s(&run),
+    ]);
+    assert_fails(&o, "nowhere");
+    assert!(!run.exists());
+}
+
+#[test]
+fn unknown_preset_and_bad_refinement_width_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data);
+    let run = tmp.path().join("run");
+    let o = cbem(&[
+        "train",
+        "--data",
+        s(&data),
+        "--preset",
+        "huge",
+        "--out",
+        s(&run),
+    ]);
+    assert_fails(&o, "unknown preset \"huge\"");
+    let o = cbem(&[
+        "train",
+        "--data",
+        s(&data),
+        "--preset",
+        "tiny3",
+        "--full-refine",
+        "0",
+        "--out",
+        s(&run),
+    ]);
+    assert_fails(&o, "full_refine");
+    assert!(!run.exists());
+}
+
+#[test]
+fn truncated_image_fails_before_training_and_leaves_no_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data);
+    let left = std::fs::read_dir(&data)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| s(p).ends_with("_LEFT_RGB.tif"))
+        .expect("a left view");
+    let bytes = std::fs::read(&left).unwrap();
+    std::fs::write(&left, &bytes[..bytes.len() / 3]).unwrap();
+    let run = tmp.path().join("run");
+    let o = cbem(&[
+        "train",
+        "--data",
+        s(&data),
+        "--preset",
+        "tiny",
+        "--steps",
+        "2",
+        "--crop",
+        "32",
+        "--batch",
+        "1",
+        "--quiet",
+        "--out",
+        s(&run),
+    ]);
+    let name = left.file_name().unwrap().to_str().unwrap();
+    assert_fails(&o, name);
+    assert!(!run.exists(), "a failed run left {}", run.display());
+}
+
+#[test]
+fn export_of_a_missing_run_or_to_an_unwritable_place_fails_cleanly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("model");
+    let o = cbem(&[
+        "export",
+        "--run",
+        s(&tmp.path().join("norun")),
+        "--out",
+        s(&out),
+    ]);
+    assert_fails(&o, "norun");
+    assert!(!out.exists());
+    // a real (2-step) run, exported below a regular file: the folder cannot be created
+    let data = tmp.path().join("data");
+    synth(&data);
+    let run = tmp.path().join("run");
+    let o = cbem(&[
+        "train",
+        "--data",
+        s(&data),
+        "--preset",
+        "tiny",
+        "--steps",
+        "2",
+        "--crop",
+        "32",
+        "--batch",
+        "1",
+        "--quiet",
+        "--out",
+        s(&run),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let file = tmp.path().join("file");
+    std::fs::write(&file, b"x").unwrap();
+    let o = cbem(&["export", "--run", s(&run), "--out", s(&file.join("model"))]);
+    assert_fails(&o, "file");
+}
+
+#[test]
+fn a_second_run_into_a_finished_run_folder_is_refused_and_changes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data);
+    let run = tmp.path().join("run");
+    let args = [
+        "train",
+        "--data",
+        s(&data),
+        "--preset",
+        "tiny",
+        "--steps",
+        "2",
+        "--crop",
+        "32",
+        "--batch",
+        "1",
+        "--quiet",
+        "--out",
+        s(&run),
+    ];
+    let o = cbem(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let weights = run.join("model.safetensors");
+    let before = std::fs::read(&weights).unwrap();
+    let o = cbem(&args);
+    assert_fails(&o, "--resume");
+    assert_eq!(std::fs::read(&weights).unwrap(), before);
+}
