@@ -273,14 +273,29 @@ pub struct LossConfig {
     /// Weight of each stage's loss, coarse to fine (CFNet-style); a single-stage model uses 1.
     #[serde(default = "default_stage_weights")]
     pub stage_weights: Vec<f32>,
+    /// Factors of the image pyramid the appearance term is averaged over (1 = full resolution);
+    /// coarse levels keep the loss informative while the disparity is several pixels off.
+    #[serde(default = "default_levels")]
+    pub levels: Vec<usize>,
+    /// Training step from which the appearance term uses full resolution only. Against the
+    /// ground truth of held-out synthetic pairs, the 1/8 level scores the truth worse than a
+    /// blurred estimate (0.068 vs 0.042 on non-occluded pixels, while full resolution scores it
+    /// better, 0.065 vs 0.071), so the pyramid only serves the first steps. Absent: always.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub full_res_from: Option<usize>,
 }
 
 impl LossConfig {
     /// The loss that applies at a training step: without the occlusion mask before
     /// `occlusion_from`.
     pub fn at_step(&self, step: usize) -> LossConfig {
+        let levels = match self.full_res_from {
+            Some(s) if step >= s => vec![1],
+            _ => self.levels.clone(),
+        };
         LossConfig {
             occlusion: self.occlusion && step >= self.occlusion_from,
+            levels,
             ..self.clone()
         }
     }
@@ -288,6 +303,10 @@ impl LossConfig {
 
 fn default_tau() -> Vec<f32> {
     vec![5.0, 2.0, 1.0]
+}
+
+fn default_levels() -> Vec<usize> {
+    vec![1, 2, 4, 8]
 }
 
 fn default_stage_weights() -> Vec<f32> {
@@ -306,6 +325,8 @@ impl Default for LossConfig {
             occlusion_from: 0,
             occ_tau: default_tau(),
             stage_weights: default_stage_weights(),
+            levels: default_levels(),
+            full_res_from: None,
         }
     }
 }
@@ -314,6 +335,12 @@ impl Default for LossConfig {
 /// Charbonnier of a soft Hamming sum over 49 taps) measured ~18 against ~0.2 for the appearance
 /// term, so 0.01 puts the two on a par (not tuned further).
 pub const CASCADE_CENSUS_WEIGHT: f32 = 0.01;
+
+/// Smoothness weight of the cascade presets. At 0.1 the term (on disparity / dmax) was ~1e-3 of
+/// the loss; fine-tuning the small cascade 200 steps at 1.0 lowered the validation EPE from 1.233
+/// to 1.193, and the ground truth of held-out pairs is smoother than the estimate (0.0031 vs
+/// 0.0087), so the stronger prior pulls the right way.
+pub const CASCADE_SMOOTH_WEIGHT: f32 = 1.0;
 
 /// How training runs.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -390,11 +417,15 @@ impl TrainConfig {
             )))
             }
         };
-        // The cascades train with the paper's full loss: census and the occlusion mask.
+        // The cascades train with the paper's full loss: census and the occlusion mask, both
+        // with a warm-up; the appearance pyramid serves the same warm-up only (see
+        // `LossConfig::full_res_from`).
         if matches!(name, "tiny3" | "small" | "paper") {
             t.loss.w_census = CASCADE_CENSUS_WEIGHT;
+            t.loss.w_sm = CASCADE_SMOOTH_WEIGHT;
             t.loss.occlusion = true;
             t.loss.occlusion_from = t.steps / 4;
+            t.loss.full_res_from = Some(t.steps / 4);
         }
         Ok(t)
     }
@@ -443,6 +474,18 @@ mod tests {
         let old_loss = r#"{"alpha":0.85,"w_ap":1.0,"w_sm":0.1,"edge_alpha":10.0}"#;
         let l: LossConfig = serde_json::from_str(old_loss).unwrap();
         assert_eq!(l, LossConfig::default());
+    }
+
+    #[test]
+    fn pyramid_levels_give_way_to_full_resolution_at_full_res_from() {
+        let mut l = LossConfig::default();
+        assert_eq!(l.at_step(1_000_000).levels, vec![1, 2, 4, 8]);
+        l.full_res_from = Some(600);
+        assert_eq!(l.at_step(599).levels, vec![1, 2, 4, 8]);
+        assert_eq!(l.at_step(600).levels, vec![1]);
+        // absent from a configuration written before the switch existed
+        let json = serde_json::to_string(&LossConfig::default()).unwrap();
+        assert!(!json.contains("full_res_from"), "{json}");
     }
 
     #[test]

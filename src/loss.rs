@@ -222,8 +222,8 @@ pub fn unsupervised_masked(
     let mut ap_total: Option<Tensor> = None;
     let (_, _, h, w) = disp.dims4()?;
     let mut n = 0usize;
-    for &f in &[1usize, 2, 4, 8] {
-        if h % f != 0 || w % f != 0 || h / f < 4 || w / f < 4 {
+    for &f in &cfg.levels {
+        if f == 0 || h % f != 0 || w % f != 0 || h / f < 4 || w / f < 4 {
             continue;
         }
         let (l, r) = (area_down(left, f)?, area_down(right, f)?);

@@ -98,6 +98,12 @@ enum Cmd {
         /// Override the smoothness weight of the unsupervised loss.
         #[arg(long)]
         w_smooth: Option<f32>,
+        /// Override the pyramid factors of the appearance term, e.g. 1 or 1,2,4,8.
+        #[arg(long, value_delimiter = ',')]
+        loss_levels: Option<Vec<usize>>,
+        /// Step from which the appearance term uses full resolution only.
+        #[arg(long)]
+        full_res_from: Option<usize>,
         /// Override the step from which the forward-backward occlusion mask applies (0 for a run
         /// started with --init from a trained core).
         #[arg(long)]
@@ -354,6 +360,8 @@ fn run(cli: Cli) -> Result<()> {
             stop_after,
             full_refine,
             w_smooth,
+            loss_levels,
+            full_res_from,
             occlusion_from,
             quiet,
             supervised,
@@ -418,6 +426,12 @@ fn run(cli: Cli) -> Result<()> {
             }
             if let Some(v) = w_smooth {
                 tc.loss.w_sm = v;
+            }
+            if let Some(v) = loss_levels {
+                tc.loss.levels = v;
+            }
+            if full_res_from.is_some() {
+                tc.loss.full_res_from = full_res_from;
             }
             if let Some(v) = occlusion_from {
                 tc.loss.occlusion_from = v;
