@@ -16,7 +16,9 @@ for dom in a b c; do
     data="$OUT/data/test-$dom"
     "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d \
         --report "$OUT/eval/report-$dom.json" > "$OUT/eval/model-$dom.json"
-    "$RUN" --json eval --model "$OUT/model-core" --data "$data" --format us3d \
+    "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --wmf-radius 0 \
+        > "$OUT/eval/nofilter-$dom.json"
+    "$RUN" --json eval --model "$OUT/model-core" --data "$data" --format us3d --wmf-radius 0 \
         > "$OUT/eval/core-$dom.json"
     target/release/cbem baseline --data "$data" --format us3d --dmax 64 --json \
         > "$OUT/eval/zero-$dom.json"
@@ -41,12 +43,14 @@ rows, res = [], {}
 for d in "abc":
     e = f"{out}/eval"
     model, core, zero = load(f"{e}/model-{d}.json"), load(f"{e}/core-{d}.json"), load(f"{e}/zero-{d}.json")
+    nofilter = load(f"{e}/nofilter-{d}.json")
     sg = load(f"{e}/sgbm-{d}.json")
     rep = load(f"{e}/report-{d}.json")
     auroc = rep["score"]["pooled"]["auroc"]
     r = {
-        "core + CBEM fine-tuning": m(model),
-        "core alone": m(core),
+        "core + CBEM fine-tuning + post-filter (the default)": m(model),
+        "core + CBEM fine-tuning, no post-filter": m(nofilter),
+        "core alone, no post-filter": m(core),
         "SGBM": (sg["sgbm"]["filled"]["epe"], sg["sgbm"]["filled"]["d1_pct"], sg["sgbm"]["filled"]["bad1_pct"]),
         "SGBM + WLS": (sg["sgbm_wls"]["filled"]["epe"], sg["sgbm_wls"]["filled"]["d1_pct"], sg["sgbm_wls"]["filled"]["bad1_pct"]),
         "constant zero": m(zero),

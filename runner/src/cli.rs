@@ -116,6 +116,44 @@ pub struct InferArgs {
     /// graph has the `left_stats`/`right_stats` inputs (older graphs are run as before).
     #[arg(long, value_enum, default_value_t = scene::SceneStats::Auto)]
     pub scene_stats: scene::SceneStats,
+    /// Post-filter.
+    #[command(flatten)]
+    pub post: PostArgs,
+}
+
+/// The edge-aware post-filter options shared by `infer` and `eval`.
+#[derive(Debug, Args, Clone, Copy)]
+pub struct PostArgs {
+    /// Radius of the edge-aware weighted-median post-filter guided by the reference view
+    /// (window 2r + 1); 0 turns it off. It moves depth edges onto intensity edges; see the model
+    /// card for its measured effect. The score is that of the unfiltered disparity.
+    #[arg(long, value_name = "PX", default_value_t = crate::postfilter::WeightedMedian::DEFAULT.radius)]
+    pub wmf_radius: usize,
+    /// Intensity scale of the post-filter's weights, in standard deviations of the reference view.
+    #[arg(long, value_name = "K", default_value_t = crate::postfilter::WeightedMedian::DEFAULT.sigma_rel)]
+    pub wmf_sigma: f32,
+}
+
+impl PostArgs {
+    /// The filter parameters, checked.
+    pub fn filter(&self) -> Result<crate::postfilter::WeightedMedian> {
+        if !(self.wmf_sigma.is_finite() && self.wmf_sigma > 0.0) {
+            return Err(Error::Usage(format!(
+                "--wmf-sigma must be a positive number, got {}",
+                self.wmf_sigma
+            )));
+        }
+        if self.wmf_radius > 64 {
+            return Err(Error::Usage(format!(
+                "--wmf-radius {} is above the supported 64 px",
+                self.wmf_radius
+            )));
+        }
+        Ok(crate::postfilter::WeightedMedian {
+            radius: self.wmf_radius,
+            sigma_rel: self.wmf_sigma,
+        })
+    }
 }
 
 /// Arguments of `cbem-run eval`.
@@ -143,6 +181,9 @@ pub struct EvalArgs {
     /// the score (sigma) against |err| > 1 px, to this JSON file.
     #[arg(long, value_name = "REPORT.json")]
     pub report: Option<PathBuf>,
+    /// Post-filter.
+    #[command(flatten)]
+    pub post: PostArgs,
 }
 
 /// Runs a parsed command line, printing its report on stdout.
@@ -238,6 +279,7 @@ pub fn infer(
         tile: a.tile,
         margin: a.margin,
         scene_stats: a.scene_stats,
+        post: a.post.filter()?,
         progress,
     };
     scene::infer(&job, ort_lib, threads)
@@ -323,6 +365,7 @@ pub fn eval(
         .format
         .parse()
         .map_err(|e: cbem::Error| Error::Usage(format!("--format {}: {e}", a.format)))?;
+    let post = a.post.filter()?;
     let dir = model_dir(a.model.as_deref())?;
     // list_pairs reports a missing folder and an empty listing itself.
     let pairs = list_pairs(&a.data, format)?;
@@ -378,7 +421,14 @@ pub fn eval(
             .into());
         }
         let t = Instant::now();
-        let (mut disp, sigma) = engine.run(&sample.left, &sample.right)?;
+        let (disp, sigma) = engine.run(&sample.left, &sample.right)?;
+        let mut disp = crate::postfilter::weighted_median(
+            &disp,
+            &sample.left,
+            post,
+            crate::postfilter::plane_std(&sample.left),
+            threads,
+        );
         infer_ms += ms(t);
         pixels += disp.width * disp.height;
         // Metrics see the raw output: they count a non-finite prediction as an error, whereas

@@ -11,6 +11,7 @@ pub mod dev;
 pub mod error;
 pub mod model;
 pub mod ortlib;
+pub mod postfilter;
 pub mod preview;
 pub mod scene;
 pub mod stream;

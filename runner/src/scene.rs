@@ -83,6 +83,10 @@ pub struct Job {
     pub margin: usize,
     /// When to standardise tiles by whole-scene statistics.
     pub scene_stats: SceneStats,
+    /// Edge-aware post-filter of each tile's disparity (radius 0: none). It runs on the tile
+    /// with its context margin, so tiles agree with a whole-image run when the margin is at
+    /// least the radius.
+    pub post: crate::postfilter::WeightedMedian,
     /// Show a progress bar on stderr (only drawn when stderr is a terminal).
     pub progress: bool,
 }
@@ -475,7 +479,16 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
         };
     let scene_stats = use_stats.then_some((left_stats, right_stats));
     let flipped_stats = scene_stats.map(|(l, r)| (r, l));
-    let mut model = |l: &Plane, r: &Plane, st| engine.run_with_stats(l, r, st);
+    let post = job.post;
+    let mut model = |l: &Plane, r: &Plane, st: Option<(ViewStats, ViewStats)>| {
+        let (d, s) = engine.run_with_stats(l, r, st)?;
+        // the guide's scale is the scene's std of the tile's reference view
+        let guide_std = st.map_or_else(|| crate::postfilter::plane_std(l), |(a, _)| a.std);
+        Ok((
+            crate::postfilter::weighted_median(&d, l, post, guide_std, threads),
+            s,
+        ))
+    };
     // Full-width disparity of the current band, left and right reference, for the LR check.
     let (mut band_l, mut band_r): (Vec<f32>, Vec<f32>) = (Vec::new(), Vec::new());
     for (y0, y1) in plan.rows() {

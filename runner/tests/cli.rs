@@ -416,6 +416,19 @@ fn unwritable_output_path() {
 }
 
 #[test]
+fn bad_post_filter_parameters_are_one_line_and_write_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let out = dir.path().join("d.tif");
+    let res = infer(&l, &r, &out, &["--wmf-sigma", "0"]);
+    assert_one_line_error(&res, "--wmf-sigma");
+    assert_no_output(dir.path(), &out);
+    let res = infer(&l, &r, &out, &["--wmf-radius", "500"]);
+    assert_one_line_error(&res, "--wmf-radius");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
 fn usage_error_is_one_line() {
     let res = cbem_run(&["infer", "--left", "a.png"]);
     assert_one_line_error(&res, "--right");

@@ -1,0 +1,218 @@
+//! Edge-aware weighted-median post-filter of a disparity map, guided by the reference view.
+//!
+//! The network's depth edges lie a few pixels off the image edges (its finest stage works at
+//! 1/2 resolution and its photometric losses compare windows). A weighted median over a window,
+//! with weights falling off with the intensity difference to the centre pixel, moves each edge
+//! onto the intensity edge without blurring it: the classic refinement of local stereo pipelines
+//! (Ma et al., "Constant time weighted median filtering for stereo matching", ICCV 2013). Its
+//! effect is measured in the default model's card.
+
+use cbem::data::raster::{Plane, INVALID_DISP};
+
+/// Parameters of the weighted-median post-filter.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WeightedMedian {
+    /// Window radius in pixels (the window is 2r + 1 square); 0 disables the filter.
+    pub radius: usize,
+    /// Intensity scale of the weights exp(-(dI / sigma)^2 / 2), as a multiple of the guide's
+    /// standard deviation, so that the filter behaves alike on 8-bit, 16-bit and dim scenes.
+    pub sigma_rel: f32,
+}
+
+impl WeightedMedian {
+    /// The default: radius 7, sigma 0.25 std (chosen on held-out synthetic pairs; see the model
+    /// card).
+    pub const DEFAULT: WeightedMedian = WeightedMedian {
+        radius: 7,
+        sigma_rel: 0.25,
+    };
+
+    /// Context a tile needs around its interior for the filter to give whole-image results.
+    pub fn halo(&self) -> usize {
+        self.radius
+    }
+}
+
+const LUT: usize = 1024;
+
+/// Filters `disp` (invalid values: non-finite or the -999 marker, which are neither used nor
+/// changed) with weights from `guide` (same size), on `threads` threads. `guide_std` is the
+/// guide's standard deviation over the scene (its intensity scale).
+pub fn weighted_median(
+    disp: &Plane,
+    guide: &Plane,
+    p: WeightedMedian,
+    guide_std: f32,
+    threads: usize,
+) -> Plane {
+    assert_eq!((disp.width, disp.height), (guide.width, guide.height));
+    if p.radius == 0 {
+        return disp.clone();
+    }
+    let (w, h) = (disp.width, disp.height);
+    let sigma = (p.sigma_rel * guide_std).max(1e-6);
+    // Weights by |dI| on a table over [0, 6 sigma]; beyond it they are below 1e-7 of the centre.
+    let span = 6.0 * sigma;
+    let lut: Vec<f32> = (0..LUT)
+        .map(|i| {
+            let t = i as f32 / (LUT - 1) as f32 * 6.0;
+            (-0.5 * t * t).exp()
+        })
+        .collect();
+    let weight = |di: f32| -> f32 {
+        let k = (di.abs() / span * (LUT - 1) as f32) as usize;
+        if k >= LUT {
+            0.0
+        } else {
+            lut[k]
+        }
+    };
+    let ok = |v: f32| v.is_finite() && v != INVALID_DISP;
+    let r = p.radius as isize;
+    let mut out = vec![0f32; w * h];
+    let threads = threads.clamp(1, h.max(1));
+    let rows_per = h.div_ceil(threads);
+    std::thread::scope(|scope| {
+        for (t, chunk) in out.chunks_mut(rows_per * w).enumerate() {
+            let (weight, ok) = (&weight, &ok);
+            scope.spawn(move || {
+                let mut buf: Vec<(f32, f32)> = Vec::with_capacity((2 * p.radius + 1).pow(2));
+                for (k, o) in chunk.iter_mut().enumerate() {
+                    let (x, y) = ((k % w) as isize, (t * rows_per + k / w) as isize);
+                    let c = disp.data[y as usize * w + x as usize];
+                    if !ok(c) {
+                        *o = c;
+                        continue;
+                    }
+                    let g0 = guide.data[y as usize * w + x as usize];
+                    buf.clear();
+                    let mut total = 0f32;
+                    for yy in (y - r).max(0)..=(y + r).min(h as isize - 1) {
+                        let row = yy as usize * w;
+                        for xx in (x - r).max(0)..=(x + r).min(w as isize - 1) {
+                            let v = disp.data[row + xx as usize];
+                            if !ok(v) {
+                                continue;
+                            }
+                            let wt = weight(guide.data[row + xx as usize] - g0);
+                            if wt > 0.0 {
+                                buf.push((v, wt));
+                                total += wt;
+                            }
+                        }
+                    }
+                    buf.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+                    let half = 0.5 * total;
+                    let mut acc = 0f32;
+                    let mut m = c;
+                    for &(v, wt) in &buf {
+                        acc += wt;
+                        if acc >= half {
+                            m = v;
+                            break;
+                        }
+                    }
+                    *o = m;
+                }
+            });
+        }
+    });
+    Plane::new(w, h, out)
+}
+
+/// Standard deviation of a plane's finite values (the guide scale of one whole image).
+pub fn plane_std(p: &Plane) -> f32 {
+    let (mut n, mut s, mut s2) = (0f64, 0f64, 0f64);
+    for &v in p.data.iter().filter(|v| v.is_finite()) {
+        n += 1.0;
+        s += v as f64;
+        s2 += (v as f64) * (v as f64);
+    }
+    if n == 0.0 {
+        return 0.0;
+    }
+    let m = s / n;
+    ((s2 / n - m * m).max(0.0)).sqrt() as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A vertical intensity edge at x = 10 and a disparity edge two columns to its right (a
+    /// fattened foreground): the filter must move the disparity edge onto the intensity edge.
+    #[test]
+    fn moves_a_fattened_depth_edge_onto_the_image_edge() {
+        let (w, h) = (24, 16);
+        let guide = Plane::new(
+            w,
+            h,
+            (0..w * h)
+                .map(|i| if i % w < 10 { 0.2 } else { 0.8 })
+                .collect(),
+        );
+        let disp = Plane::new(
+            w,
+            h,
+            (0..w * h)
+                .map(|i| if i % w < 12 { 5.0 } else { -3.0 })
+                .collect(),
+        );
+        let p = WeightedMedian {
+            radius: 3,
+            sigma_rel: 0.25,
+        };
+        let out = weighted_median(&disp, &guide, p, plane_std(&guide), 2);
+        for y in 0..h {
+            for x in 0..w {
+                let want = if x < 10 { 5.0 } else { -3.0 };
+                assert_eq!(out.data[y * w + x], want, "at ({x}, {y})");
+            }
+        }
+    }
+
+    #[test]
+    fn keeps_constant_maps_and_invalid_pixels_and_radius_zero_is_identity() {
+        let (w, h) = (9, 7);
+        let guide = Plane::new(w, h, (0..w * h).map(|i| (i % 5) as f32 * 0.1).collect());
+        let mut d = vec![2.5f32; w * h];
+        d[10] = INVALID_DISP;
+        d[20] = f32::NAN;
+        let disp = Plane::new(w, h, d);
+        let out = weighted_median(&disp, &guide, WeightedMedian::DEFAULT, 0.1, 3);
+        for (i, v) in out.data.iter().enumerate() {
+            match i {
+                10 => assert_eq!(*v, INVALID_DISP),
+                20 => assert!(v.is_nan()),
+                _ => assert_eq!(*v, 2.5),
+            }
+        }
+        let off = WeightedMedian {
+            radius: 0,
+            sigma_rel: 0.25,
+        };
+        let same = weighted_median(&disp, &guide, off, 0.1, 1);
+        assert_eq!(same.data[..10], disp.data[..10]);
+    }
+
+    /// The result does not depend on the number of threads.
+    #[test]
+    fn threads_do_not_change_the_result() {
+        let (w, h) = (31, 17);
+        let guide = Plane::new(
+            w,
+            h,
+            (0..w * h)
+                .map(|i| ((i * 37) % 101) as f32 / 100.0)
+                .collect(),
+        );
+        let disp = Plane::new(
+            w,
+            h,
+            (0..w * h).map(|i| ((i * 13) % 29) as f32 - 14.0).collect(),
+        );
+        let a = weighted_median(&disp, &guide, WeightedMedian::DEFAULT, 0.3, 1);
+        let b = weighted_median(&disp, &guide, WeightedMedian::DEFAULT, 0.3, 4);
+        assert_eq!(a.data, b.data);
+    }
+}
