@@ -101,23 +101,60 @@ pub fn weighted_median(
                             }
                         }
                     }
-                    buf.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-                    let half = 0.5 * total;
-                    let mut acc = 0f32;
-                    let mut m = c;
-                    for &(v, wt) in &buf {
-                        acc += wt;
-                        if acc >= half {
-                            m = v;
-                            break;
-                        }
-                    }
-                    *o = m;
+                    *o = select_weighted(&mut buf, 0.5 * total).unwrap_or(c);
                 }
             });
         }
     });
     Plane::new(w, h, out)
+}
+
+/// The smallest value whose cumulative weight (values ascending) reaches `target`: a weighted
+/// quickselect with a three-way partition, linear on average where sorting the window was the
+/// filter's main cost. None for an empty slice.
+fn select_weighted(buf: &mut [(f32, f32)], mut target: f32) -> Option<f32> {
+    let (mut lo, mut hi) = (0usize, buf.len());
+    while hi - lo > 16 {
+        let s = &mut buf[lo..hi];
+        let n = s.len();
+        let (a, b, c) = (s[0].0, s[n / 2].0, s[n - 1].0);
+        let pivot = a.max(b.min(c)).min(b.max(c)); // median of three
+                                                   // Dutch-flag partition: [less | equal | greater]
+        let (mut lt, mut i, mut gt) = (0usize, 0usize, n);
+        while i < gt {
+            let v = s[i].0;
+            if v < pivot {
+                s.swap(lt, i);
+                lt += 1;
+                i += 1;
+            } else if v > pivot {
+                gt -= 1;
+                s.swap(i, gt);
+            } else {
+                i += 1;
+            }
+        }
+        let w_less: f32 = s[..lt].iter().map(|p| p.1).sum();
+        let w_eq: f32 = s[lt..gt].iter().map(|p| p.1).sum();
+        if target <= w_less && lt > 0 {
+            hi = lo + lt;
+        } else if target <= w_less + w_eq || gt == n {
+            return Some(pivot);
+        } else {
+            target -= w_less + w_eq;
+            lo += gt;
+        }
+    }
+    let s = &mut buf[lo..hi];
+    s.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+    let mut acc = 0f32;
+    for &(v, w) in s.iter() {
+        acc += w;
+        if acc >= target {
+            return Some(v);
+        }
+    }
+    s.last().map(|p| p.0)
 }
 
 /// Standard deviation of a plane's finite values (the guide scale of one whole image).
@@ -193,6 +230,46 @@ mod tests {
         };
         let same = weighted_median(&disp, &guide, off, 0.1, 1);
         assert_eq!(same.data[..10], disp.data[..10]);
+    }
+
+    /// The quickselect gives the sorted-scan answer on random windows with ties and long runs.
+    #[test]
+    fn weighted_select_matches_a_sorted_scan() {
+        let mut state = 12345u32;
+        let mut next = || {
+            state = state.wrapping_mul(1664525).wrapping_add(1013904223);
+            state >> 8
+        };
+        for case in 0..400 {
+            let n = 1 + (next() % 240) as usize;
+            let buf: Vec<(f32, f32)> = (0..n)
+                .map(|_| {
+                    // few distinct values in some cases, to exercise the equal band
+                    let v = if case % 3 == 0 {
+                        (next() % 5) as f32
+                    } else {
+                        (next() % 10_000) as f32 / 100.0
+                    };
+                    // weights in eighths: their partial sums are exact in f32, so the two
+                    // methods' different summation orders cannot disagree at the boundary
+                    (v, 1.0 + (next() % 8) as f32 / 8.0)
+                })
+                .collect();
+            let total: f32 = buf.iter().map(|p| p.1).sum();
+            let mut sorted = buf.clone();
+            sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let mut acc = 0f32;
+            let want = sorted
+                .iter()
+                .find(|p| {
+                    acc += p.1;
+                    acc >= 0.5 * total
+                })
+                .map(|p| p.0);
+            let got = select_weighted(&mut buf.clone(), 0.5 * total);
+            assert_eq!(got, want, "case {case}, n {n}");
+        }
+        assert_eq!(select_weighted(&mut [], 1.0), None);
     }
 
     /// The result does not depend on the number of threads.
