@@ -45,8 +45,24 @@ pub fn weighted_median(
     guide_std: f32,
     threads: usize,
 ) -> Plane {
+    let all = (0, disp.width, 0, disp.height);
+    weighted_median_in(disp, guide, p, guide_std, threads, all)
+}
+
+/// [`weighted_median`] of the pixels in `region` = (x0, x1, y0, y1) only (their windows still
+/// reach outside it); the rest of the plane is returned unchanged. A tile filters its interior
+/// this way, with its context margin as the windows' support.
+pub fn weighted_median_in(
+    disp: &Plane,
+    guide: &Plane,
+    p: WeightedMedian,
+    guide_std: f32,
+    threads: usize,
+    (rx0, rx1, ry0, ry1): (usize, usize, usize, usize),
+) -> Plane {
     assert_eq!((disp.width, disp.height), (guide.width, guide.height));
-    if p.radius == 0 {
+    assert!(rx0 <= rx1 && rx1 <= disp.width && ry0 <= ry1 && ry1 <= disp.height);
+    if p.radius == 0 || rx0 == rx1 || ry0 == ry1 {
         return disp.clone();
     }
     let (w, h) = (disp.width, disp.height);
@@ -59,26 +75,31 @@ pub fn weighted_median(
             (-0.5 * t * t).exp()
         })
         .collect();
+    let to_index = (LUT - 1) as f32 / span;
     let weight = |di: f32| -> f32 {
-        let k = (di.abs() / span * (LUT - 1) as f32) as usize;
-        if k >= LUT {
-            0.0
-        } else {
-            lut[k]
-        }
+        // `as usize` saturates, so a huge difference lands beyond the table
+        lut.get((di.abs() * to_index) as usize)
+            .copied()
+            .unwrap_or(0.0)
     };
     let ok = |v: f32| v.is_finite() && v != INVALID_DISP;
     let r = p.radius as isize;
-    let mut out = vec![0f32; w * h];
-    let threads = threads.clamp(1, h.max(1));
-    let rows_per = h.div_ceil(threads);
+    let mut out = disp.data.clone();
+    let rh = ry1 - ry0;
+    let threads = threads.clamp(1, rh);
+    let rows_per = rh.div_ceil(threads);
     std::thread::scope(|scope| {
-        for (t, chunk) in out.chunks_mut(rows_per * w).enumerate() {
+        let rows = &mut out[ry0 * w..ry1 * w];
+        for (t, chunk) in rows.chunks_mut(rows_per * w).enumerate() {
             let (weight, ok) = (&weight, &ok);
             scope.spawn(move || {
                 let mut buf: Vec<(f32, f32)> = Vec::with_capacity((2 * p.radius + 1).pow(2));
                 for (k, o) in chunk.iter_mut().enumerate() {
-                    let (x, y) = ((k % w) as isize, (t * rows_per + k / w) as isize);
+                    let xu = k % w;
+                    if xu < rx0 || xu >= rx1 {
+                        continue;
+                    }
+                    let (x, y) = (xu as isize, (ry0 + t * rows_per + k / w) as isize);
                     let c = disp.data[y as usize * w + x as usize];
                     if !ok(c) {
                         *o = c;
@@ -87,15 +108,17 @@ pub fn weighted_median(
                     let g0 = guide.data[y as usize * w + x as usize];
                     buf.clear();
                     let mut total = 0f32;
+                    let (xa, xb) = (
+                        (x - r).max(0) as usize,
+                        (x + r).min(w as isize - 1) as usize,
+                    );
                     for yy in (y - r).max(0)..=(y + r).min(h as isize - 1) {
                         let row = yy as usize * w;
-                        for xx in (x - r).max(0)..=(x + r).min(w as isize - 1) {
-                            let v = disp.data[row + xx as usize];
-                            if !ok(v) {
-                                continue;
-                            }
-                            let wt = weight(guide.data[row + xx as usize] - g0);
-                            if wt > 0.0 {
+                        let drow = &disp.data[row + xa..=row + xb];
+                        let grow = &guide.data[row + xa..=row + xb];
+                        for (&v, &g) in drow.iter().zip(grow) {
+                            let wt = weight(g - g0);
+                            if wt > 0.0 && ok(v) {
                                 buf.push((v, wt));
                                 total += wt;
                             }
@@ -270,6 +293,33 @@ mod tests {
             assert_eq!(got, want, "case {case}, n {n}");
         }
         assert_eq!(select_weighted(&mut [], 1.0), None);
+    }
+
+    /// Filtering a region equals filtering everything and keeping the region.
+    #[test]
+    fn region_filter_matches_the_whole_filter_inside_and_keeps_the_rest() {
+        let (w, h) = (29, 21);
+        let guide = Plane::new(
+            w,
+            h,
+            (0..w * h).map(|i| ((i * 53) % 97) as f32 / 96.0).collect(),
+        );
+        let disp = Plane::new(
+            w,
+            h,
+            (0..w * h).map(|i| ((i * 7) % 31) as f32 * 0.5).collect(),
+        );
+        let p = WeightedMedian::DEFAULT;
+        let whole = weighted_median(&disp, &guide, p, 0.3, 2);
+        let part = weighted_median_in(&disp, &guide, p, 0.3, 3, (5, 20, 4, 13));
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                let inside = (5..20).contains(&x) && (4..13).contains(&y);
+                let want = if inside { whole.data[i] } else { disp.data[i] };
+                assert_eq!(part.data[i], want, "at ({x}, {y})");
+            }
+        }
     }
 
     /// The result does not depend on the number of threads.

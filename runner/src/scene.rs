@@ -480,12 +480,12 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     let scene_stats = use_stats.then_some((left_stats, right_stats));
     let flipped_stats = scene_stats.map(|(l, r)| (r, l));
     let post = job.post;
-    let mut model = |l: &Plane, r: &Plane, st: Option<(ViewStats, ViewStats)>| {
+    let mut model = |l: &Plane, r: &Plane, st: Option<(ViewStats, ViewStats)>, interior| {
         let (d, s) = engine.run_with_stats(l, r, st)?;
         // the guide's scale is the scene's std of the tile's reference view
         let guide_std = st.map_or_else(|| crate::postfilter::plane_std(l), |(a, _)| a.std);
         Ok((
-            crate::postfilter::weighted_median(&d, l, post, guide_std, threads),
+            crate::postfilter::weighted_median_in(&d, l, post, guide_std, threads, interior),
             s,
         ))
     };
@@ -503,7 +503,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
             &mut right,
             (y0, y1),
             shift,
-            |l: &Plane, r: &Plane| model(l, r, scene_stats),
+            |l: &Plane, r: &Plane, i| model(l, r, scene_stats, i),
             |mut t: TileOut| {
                 bar.inc(1);
                 let (x0, x1) = t.cols;
@@ -550,7 +550,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
                 &mut Flipped(&mut left),
                 (y0, y1),
                 shift,
-                |l: &Plane, r: &Plane| model(l, r, flipped_stats),
+                |l: &Plane, r: &Plane, i| model(l, r, flipped_stats, i),
                 |mut t: TileOut| {
                     bar.inc(1);
                     sanitize(&mut t.disp.data);

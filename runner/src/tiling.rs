@@ -178,8 +178,12 @@ pub struct TileOut {
     pub sigma: Plane,
 }
 
+/// The interior of a tile inside its window, as (x0, x1, y0, y1) in window pixels.
+pub type Interior = (usize, usize, usize, usize);
+
 /// Runs `model` tile by tile over the band of interior rows [y0, y1), left to right, and hands
-/// every finished tile to `on_tile`.
+/// every finished tile to `on_tile`. `model` gets the tile's window of both views and where its
+/// interior lies in it (work beyond the interior, like a post-filter, can stop there).
 ///
 /// Each tile reads only its own window of both views ([`Plan::window_cols`] x
 /// [`Plan::context_rows`]), so memory is a few tiles whatever the scene's size. The right view
@@ -197,7 +201,7 @@ pub fn run_band<L, R, F, P>(
 where
     L: Window,
     R: Window,
-    F: FnMut(&Plane, &Plane) -> Result<(Plane, Plane)>,
+    F: FnMut(&Plane, &Plane, Interior) -> Result<(Plane, Plane)>,
     P: FnMut(TileOut) -> Result<()>,
 {
     let (ya, yb) = plan.context_rows(y0, y1);
@@ -205,7 +209,7 @@ where
         let (u0, u1) = plan.window_cols(x0, x1);
         let l = left.window(u0, u1, ya, yb)?;
         let r = shifted_window(right, (u0, u1), (ya, yb), shift)?;
-        let (d, s) = model(&l, &r)?;
+        let (d, s) = model(&l, &r, (x0 - u0, x1 - u0, y0 - ya, y1 - ya))?;
         let (tw, th) = (x1 - x0, y1 - y0);
         let mut disp = Vec::with_capacity(tw * th);
         let mut sigma = Vec::with_capacity(tw * th);
@@ -231,8 +235,8 @@ mod tests {
     /// A stand-in model with a known, finite receptive field: the disparity at x is a box mean of
     /// the left view over radius `r` minus the right view at x - 20 and x + 5 (inside a [-5, 21)
     /// search), sigma the right view at x - 20. Out-of-window reads clamp, like a padded network.
-    fn mock(r: i64) -> impl FnMut(&Plane, &Plane) -> Result<(Plane, Plane)> {
-        move |l: &Plane, rt: &Plane| {
+    fn mock(r: i64) -> impl FnMut(&Plane, &Plane, Interior) -> Result<(Plane, Plane)> {
+        move |l: &Plane, rt: &Plane, _| {
             let (w, h) = (l.width as i64, l.height as i64);
             let at = |p: &Plane, x: i64, y: i64| {
                 p.data[(y.clamp(0, h - 1) * w + x.clamp(0, w - 1)) as usize]
@@ -334,7 +338,7 @@ mod tests {
         let (shifted, _) = tiled(&plan, &l, &r, 6, 0);
         // Reference: shift the right view by hand, run once, add 6.
         let r6 = shifted_window(&mut r.clone(), (0, w), (0, h), 6).unwrap();
-        let (d, _) = mock(0)(&l, &r6).unwrap();
+        let (d, _) = mock(0)(&l, &r6, (0, 0, 0, 0)).unwrap();
         let want: Vec<f32> = d.data.iter().map(|v| v + 6.0).collect();
         assert_eq!(shifted.data, want);
         assert_eq!(r6.data[10], r.data[4]);
