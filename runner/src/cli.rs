@@ -314,7 +314,9 @@ pub struct EvalSummary {
     pub mean_per_image_bad1: f64,
     /// Session creation time in milliseconds.
     pub load_ms: f64,
-    /// Mean inference time per pair in milliseconds (graph run only).
+    /// The post-filter applied to every disparity (None: none).
+    pub post_filter: Option<crate::postfilter::WeightedMedian>,
+    /// Mean inference time per pair in milliseconds (graph run and post-filter).
     pub ms_per_pair: f64,
     /// Inference throughput in megapixels per second over all pairs.
     pub mpx_per_s: f64,
@@ -323,13 +325,14 @@ pub struct EvalSummary {
 impl EvalSummary {
     fn text(&self) -> String {
         format!(
-            "{} pair(s) from {} ({}), range [{}, {}), model {}\n{}mean/image bad1 {:.2} %\ntime: load {:.1} ms, {:.1} ms per pair, {:.2} Mpx/s, {} thread(s)\n",
+            "{} pair(s) from {} ({}), range [{}, {}), model {}, {}\n{}mean/image bad1 {:.2} %\ntime: load {:.1} ms, {:.1} ms per pair, {:.2} Mpx/s, {} thread(s)\n",
             self.pairs,
             self.data.display(),
             self.format,
             self.range.0,
             self.range.1,
             self.model.display(),
+            crate::postfilter::WeightedMedian::describe(self.post_filter),
             self.metrics.table(),
             100.0 * self.mean_per_image_bad1,
             self.load_ms,
@@ -500,6 +503,7 @@ pub fn eval(
         mean_per_image_bad1: mean_finite(metrics.per_image.iter().map(|(_, s)| s.bad1())),
         metrics,
         load_ms,
+        post_filter: post.active(),
         ms_per_pair: infer_ms / pairs.len() as f64,
         mpx_per_s: mpx_per_s(pixels, infer_ms),
     })

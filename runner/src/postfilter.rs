@@ -10,7 +10,7 @@
 use cbem::data::raster::{Plane, INVALID_DISP};
 
 /// Parameters of the weighted-median post-filter.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct WeightedMedian {
     /// Window radius in pixels (the window is 2r + 1 square); 0 disables the filter.
     pub radius: usize,
@@ -30,6 +30,22 @@ impl WeightedMedian {
     /// Context a tile needs around its interior for the filter to give whole-image results.
     pub fn halo(&self) -> usize {
         self.radius
+    }
+
+    /// The filter when it does anything (for reports), else None.
+    pub fn active(self) -> Option<Self> {
+        (self.radius > 0).then_some(self)
+    }
+
+    /// One-line description for text reports.
+    pub fn describe(post: Option<Self>) -> String {
+        match post {
+            Some(p) => format!(
+                "weighted-median post-filter r {} px, sigma {} std",
+                p.radius, p.sigma_rel
+            ),
+            None => "no post-filter".into(),
+        }
     }
 }
 

@@ -137,6 +137,8 @@ pub struct InferReport {
     pub tile: usize,
     /// Context margin.
     pub margin: usize,
+    /// The post-filter applied to the disparity (None: none).
+    pub post_filter: Option<crate::postfilter::WeightedMedian>,
     /// Graph runs (twice the tile count with a right disparity or LR mask).
     pub tiles: usize,
     /// Whole-scene (left, right) statistics fed to the graph, if any.
@@ -187,6 +189,10 @@ impl InferReport {
             self.tiles,
             self.tile,
             self.margin
+        );
+        s += &format!(
+            "{}\n",
+            crate::postfilter::WeightedMedian::describe(self.post_filter)
         );
         if let Some((l, r)) = self.scene_stats {
             s += &format!(
@@ -647,6 +653,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
         shift,
         tile: plan.tile,
         margin: plan.margin,
+        post_filter: job.post.active(),
         tiles: runs,
         scene_stats,
         invalid_pixels: invalid,
