@@ -43,9 +43,12 @@ fn shipped_tiny_model_loads_verifies_and_beats_zero() {
     );
 }
 
-/// EPE of `models/default` on the two bundled `samples/city-c` pairs, as its model card states
-/// (`cbem-run eval --data samples/city-c --format us3d`, 2 threads).
+/// EPE of `models/default` on the two bundled `samples/city-c` pairs, as its model card states:
+/// the graph's output (`cbem-run eval --data samples/city-c --format us3d --wmf-radius 0`) and
+/// with the runner's default post-filter (`cbem-run eval --data samples/city-c --format us3d`),
+/// 2 threads.
 const DEFAULT_CARD_EPE: f64 = 1.2789;
+const DEFAULT_CARD_EPE_FILTERED: f64 = 1.1022;
 /// onnxruntime's kernels differ by CPU (AVX2 vs AVX-512 FMA) and thread count at the 1e-5 px
 /// level; the card rounds to 1e-3. 0.01 px absorbs both and still catches any change of weights,
 /// input normalisation or graph (those move the EPE by 0.05 px or more).
@@ -73,6 +76,7 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
     assert!(engine.has_cbem());
     let (dmin, dmax) = (m.disparity_range.min, m.disparity_range.max);
     let mut st = DispStats::default();
+    let mut st_f = DispStats::default();
     let pairs = cbem::data::dataset::list_pairs(
         &root.join("samples/city-c"),
         cbem::data::dataset::Format::Us3d,
@@ -83,9 +87,23 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         let s = cbem::data::dataset::load_sample(p).unwrap();
         let (d, score) = engine.run(&s.left, &s.right).unwrap();
         assert!(score.data.iter().all(|v| (0.0..=1.0).contains(v)));
-        st.accumulate(&d.data, &s.disp.unwrap().data, dmin, dmax);
+        let gt = s.disp.unwrap();
+        st.accumulate(&d.data, &gt.data, dmin, dmax);
+        let post = cbem_runner::postfilter::WeightedMedian::DEFAULT;
+        let std = cbem_runner::postfilter::plane_std(&s.left);
+        let f = cbem_runner::postfilter::weighted_median(&d, &s.left, post, std, 2);
+        st_f.accumulate(&f.data, &gt.data, dmin, dmax);
     }
-    eprintln!("shipped default on samples/city-c: EPE {:.4}", st.epe());
+    eprintln!(
+        "shipped default on samples/city-c: EPE {:.4}, post-filtered {:.4}",
+        st.epe(),
+        st_f.epe()
+    );
+    assert!(
+        (st_f.epe() - DEFAULT_CARD_EPE_FILTERED).abs() <= DEFAULT_MARGIN,
+        "post-filtered EPE {:.4} vs the model card's {DEFAULT_CARD_EPE_FILTERED}",
+        st_f.epe()
+    );
     assert!(
         (st.epe() - DEFAULT_CARD_EPE).abs() <= DEFAULT_MARGIN,
         "EPE {:.4} vs the model card's {DEFAULT_CARD_EPE}",
