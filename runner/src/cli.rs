@@ -132,6 +132,10 @@ pub struct PostArgs {
     /// Intensity scale of the post-filter's weights, in standard deviations of the reference view.
     #[arg(long, value_name = "K", default_value_t = crate::postfilter::WeightedMedian::DEFAULT.sigma_rel)]
     pub wmf_sigma: f32,
+    /// Let only left-right consistent pixels vote in the post-filter, which fills occlusions from
+    /// their look-alike neighbours; runs the model a second time on the mirrored pair.
+    #[arg(long)]
+    pub lr_fill: bool,
 }
 
 impl PostArgs {
@@ -149,9 +153,15 @@ impl PostArgs {
                 self.wmf_radius
             )));
         }
+        if self.lr_fill && self.wmf_radius == 0 {
+            return Err(Error::Usage(
+                "--lr-fill needs the post-filter (--wmf-radius > 0)".into(),
+            ));
+        }
         Ok(crate::postfilter::WeightedMedian {
             radius: self.wmf_radius,
             sigma_rel: self.wmf_sigma,
+            lr_support: self.lr_fill,
         })
     }
 }
@@ -425,13 +435,16 @@ pub fn eval(
         }
         let t = Instant::now();
         let (disp, sigma) = engine.run(&sample.left, &sample.right)?;
-        let mut disp = crate::postfilter::weighted_median(
-            &disp,
+        let mut disp = crate::postfilter::filter_pair(
+            &mut engine,
             &sample.left,
+            &sample.right,
+            disp,
+            None,
             post,
-            crate::postfilter::plane_std(&sample.left),
             threads,
-        );
+            None,
+        )?;
         infer_ms += ms(t);
         pixels += disp.width * disp.height;
         // Metrics see the raw output: they count a non-finite prediction as an error, whereas

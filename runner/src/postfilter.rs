@@ -17,6 +17,9 @@ pub struct WeightedMedian {
     /// Intensity scale of the weights exp(-(dI / sigma)^2 / 2), as a multiple of the guide's
     /// standard deviation, so that the filter behaves alike on 8-bit, 16-bit and dim scenes.
     pub sigma_rel: f32,
+    /// Let only left-right consistent pixels (within 1 px) vote, so that occluded ones are
+    /// filled from their look-alike neighbours; costs a second pass of the model per tile.
+    pub lr_support: bool,
 }
 
 impl WeightedMedian {
@@ -25,6 +28,7 @@ impl WeightedMedian {
     pub const DEFAULT: WeightedMedian = WeightedMedian {
         radius: 7,
         sigma_rel: 0.25,
+        lr_support: false,
     };
 
     /// Context a tile needs around its interior for the filter to give whole-image results.
@@ -41,8 +45,14 @@ impl WeightedMedian {
     pub fn describe(post: Option<Self>) -> String {
         match post {
             Some(p) => format!(
-                "weighted-median post-filter r {} px, sigma {} std",
-                p.radius, p.sigma_rel
+                "weighted-median post-filter r {} px, sigma {} std{}",
+                p.radius,
+                p.sigma_rel,
+                if p.lr_support {
+                    ", left-right consistent support"
+                } else {
+                    ""
+                }
             ),
             None => "no post-filter".into(),
         }
@@ -62,12 +72,17 @@ pub fn weighted_median(
     threads: usize,
 ) -> Plane {
     let all = (0, disp.width, 0, disp.height);
-    weighted_median_in(disp, guide, p, guide_std, threads, all)
+    weighted_median_in(disp, guide, p, guide_std, threads, all, None)
 }
 
 /// [`weighted_median`] of the pixels in `region` = (x0, x1, y0, y1) only (their windows still
 /// reach outside it); the rest of the plane is returned unchanged. A tile filters its interior
 /// this way, with its context margin as the windows' support.
+///
+/// With `support` (one byte a pixel, 0 = do not use), only supported pixels vote: unsupported
+/// ones (left-right inconsistent, typically occluded) are filled from the neighbours that look
+/// like them, so an occluded strip of background takes the background's disparity whichever
+/// side of the occluder it lies on, with no rule about the sign of the disparity.
 pub fn weighted_median_in(
     disp: &Plane,
     guide: &Plane,
@@ -75,8 +90,12 @@ pub fn weighted_median_in(
     guide_std: f32,
     threads: usize,
     (rx0, rx1, ry0, ry1): (usize, usize, usize, usize),
+    support: Option<&[u8]>,
 ) -> Plane {
     assert_eq!((disp.width, disp.height), (guide.width, guide.height));
+    if let Some(s) = support {
+        assert_eq!(s.len(), disp.data.len());
+    }
     assert!(rx0 <= rx1 && rx1 <= disp.width && ry0 <= ry1 && ry1 <= disp.height);
     if p.radius == 0 || rx0 == rx1 || ry0 == ry1 {
         return disp.clone();
@@ -132,11 +151,25 @@ pub fn weighted_median_in(
                         let row = yy as usize * w;
                         let drow = &disp.data[row + xa..=row + xb];
                         let grow = &guide.data[row + xa..=row + xb];
-                        for (&v, &g) in drow.iter().zip(grow) {
-                            let wt = weight(g - g0);
-                            if wt > 0.0 && ok(v) {
-                                buf.push((v, wt));
-                                total += wt;
+                        match support {
+                            None => {
+                                for (&v, &g) in drow.iter().zip(grow) {
+                                    let wt = weight(g - g0);
+                                    if wt > 0.0 && ok(v) {
+                                        buf.push((v, wt));
+                                        total += wt;
+                                    }
+                                }
+                            }
+                            Some(sup) => {
+                                let srow = &sup[row + xa..=row + xb];
+                                for ((&v, &g), &m) in drow.iter().zip(grow).zip(srow) {
+                                    let wt = weight(g - g0);
+                                    if wt > 0.0 && m != 0 && ok(v) {
+                                        buf.push((v, wt));
+                                        total += wt;
+                                    }
+                                }
                             }
                         }
                     }
@@ -196,6 +229,59 @@ fn select_weighted(buf: &mut [(f32, f32)], mut target: f32) -> Option<f32> {
     s.last().map(|p| p.0)
 }
 
+/// Post-filters the left disparity `disp` of the pair (`left`, `right`) as `p` says, over
+/// `region` (None: everywhere). With `p.lr_support` it first runs `engine` on the mirrored,
+/// swapped pair (with the swapped `stats`) for the right view's disparity and lets only the
+/// left-right consistent pixels vote. `stats` also gives the guide's scale (the left std);
+/// without it the left view's own std is used.
+#[allow(clippy::too_many_arguments)]
+pub fn filter_pair(
+    engine: &mut crate::model::Engine,
+    left: &Plane,
+    right: &Plane,
+    disp: Plane,
+    stats: Option<(crate::model::ViewStats, crate::model::ViewStats)>,
+    p: WeightedMedian,
+    threads: usize,
+    region: Option<(usize, usize, usize, usize)>,
+) -> crate::Result<Plane> {
+    if p.radius == 0 {
+        return Ok(disp);
+    }
+    let guide_std = stats.map_or_else(|| plane_std(left), |(a, _)| a.std);
+    let support = if p.lr_support {
+        let (dr, _) =
+            engine.run_with_stats(&flip_x(right), &flip_x(left), stats.map(|(a, b)| (b, a)))?;
+        // flipped back it is the right view's disparity with the left view's sign
+        Some(crate::scene::lr_check(
+            &disp.data,
+            &flip_x(&dr).data,
+            disp.width,
+        ))
+    } else {
+        None
+    };
+    let region = region.unwrap_or((0, disp.width, 0, disp.height));
+    Ok(weighted_median_in(
+        &disp,
+        left,
+        p,
+        guide_std,
+        threads,
+        region,
+        support.as_deref(),
+    ))
+}
+
+/// A plane mirrored left to right.
+pub fn flip_x(p: &Plane) -> Plane {
+    let mut d = Vec::with_capacity(p.data.len());
+    for row in p.data.chunks_exact(p.width.max(1)) {
+        d.extend(row.iter().rev());
+    }
+    Plane::new(p.width, p.height, d)
+}
+
 /// Standard deviation of a plane's finite values (the guide scale of one whole image).
 pub fn plane_std(p: &Plane) -> f32 {
     let (mut n, mut s, mut s2) = (0f64, 0f64, 0f64);
@@ -236,7 +322,7 @@ mod tests {
         );
         let p = WeightedMedian {
             radius: 3,
-            sigma_rel: 0.25,
+            ..WeightedMedian::DEFAULT
         };
         let out = weighted_median(&disp, &guide, p, plane_std(&guide), 2);
         for y in 0..h {
@@ -265,7 +351,7 @@ mod tests {
         }
         let off = WeightedMedian {
             radius: 0,
-            sigma_rel: 0.25,
+            ..WeightedMedian::DEFAULT
         };
         let same = weighted_median(&disp, &guide, off, 0.1, 1);
         assert_eq!(same.data[..10], disp.data[..10]);
@@ -327,13 +413,62 @@ mod tests {
         );
         let p = WeightedMedian::DEFAULT;
         let whole = weighted_median(&disp, &guide, p, 0.3, 2);
-        let part = weighted_median_in(&disp, &guide, p, 0.3, 3, (5, 20, 4, 13));
+        let part = weighted_median_in(&disp, &guide, p, 0.3, 3, (5, 20, 4, 13), None);
         for y in 0..h {
             for x in 0..w {
                 let i = y * w + x;
                 let inside = (5..20).contains(&x) && (4..13).contains(&y);
                 let want = if inside { whole.data[i] } else { disp.data[i] };
                 assert_eq!(part.data[i], want, "at ({x}, {y})");
+            }
+        }
+    }
+
+    /// An occluded strip whose estimate copies the occluder is filled from the unoccluded
+    /// pixels of its own intensity: on either side of the occluder, i.e. for either sign.
+    #[test]
+    fn unsupported_strip_takes_the_disparity_of_look_alike_neighbours() {
+        let (w, h) = (30, 12);
+        for occluder_right in [true, false] {
+            // background intensity 0.2 / disparity 1; occluder 0.8 / 6; strip of background
+            // intensity next to the occluder with the occluder's (wrong) disparity, unsupported
+            let occ = |x: usize| if occluder_right { x >= 15 } else { x < 15 };
+            let strip = |x: usize| {
+                if occluder_right {
+                    (12..15).contains(&x)
+                } else {
+                    (15..18).contains(&x)
+                }
+            };
+            let guide = Plane::new(
+                w,
+                h,
+                (0..w * h)
+                    .map(|i| if occ(i % w) { 0.8 } else { 0.2 })
+                    .collect(),
+            );
+            let disp = Plane::new(
+                w,
+                h,
+                (0..w * h)
+                    .map(|i| if occ(i % w) || strip(i % w) { 6.0 } else { 1.0 })
+                    .collect(),
+            );
+            let sup: Vec<u8> = (0..w * h).map(|i| u8::from(!strip(i % w))).collect();
+            let p = WeightedMedian {
+                radius: 4,
+                ..WeightedMedian::DEFAULT
+            };
+            let all = (0, w, 0, h);
+            let out = weighted_median_in(&disp, &guide, p, plane_std(&guide), 2, all, Some(&sup));
+            for i in 0..w * h {
+                let want = if occ(i % w) { 6.0 } else { 1.0 };
+                assert_eq!(
+                    out.data[i],
+                    want,
+                    "occluder right {occluder_right}, x {}",
+                    i % w
+                );
             }
         }
     }

@@ -488,12 +488,17 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     let post = job.post;
     let mut model = |l: &Plane, r: &Plane, st: Option<(ViewStats, ViewStats)>, interior| {
         let (d, s) = engine.run_with_stats(l, r, st)?;
-        // the guide's scale is the scene's std of the tile's reference view
-        let guide_std = st.map_or_else(|| crate::postfilter::plane_std(l), |(a, _)| a.std);
-        Ok((
-            crate::postfilter::weighted_median_in(&d, l, post, guide_std, threads, interior),
-            s,
-        ))
+        let d = crate::postfilter::filter_pair(
+            &mut engine,
+            l,
+            r,
+            d,
+            st,
+            post,
+            threads,
+            Some(interior),
+        )?;
+        Ok((d, s))
     };
     // Full-width disparity of the current band, left and right reference, for the LR check.
     let (mut band_l, mut band_r): (Vec<f32>, Vec<f32>) = (Vec::new(), Vec::new());

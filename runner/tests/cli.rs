@@ -416,6 +416,31 @@ fn unwritable_output_path() {
 }
 
 #[test]
+fn lr_fill_runs_the_mirrored_pass_and_keeps_a_consistent_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let out = dir.path().join("d.tif");
+    let res = infer(&l, &r, &out, &["--lr-fill", "--json"]);
+    assert!(
+        res.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let doc: serde_json::Value = serde_json::from_slice(&res.stdout).unwrap();
+    assert_eq!(doc["post_filter"]["lr_support"], serde_json::json!(true));
+    // the fixture's constant map is consistent from both sides, so the filter keeps it
+    let disp = read_disparity(&out).unwrap();
+    assert!(disp.data.iter().all(|&v| v == FIXTURE_DISP));
+    let res = infer(
+        &l,
+        &r,
+        &dir.path().join("e.tif"),
+        &["--lr-fill", "--wmf-radius", "0"],
+    );
+    assert_one_line_error(&res, "--lr-fill");
+}
+
+#[test]
 fn bad_post_filter_parameters_are_one_line_and_write_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let (l, r) = write_pair(dir.path(), W, H);
