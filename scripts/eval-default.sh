@@ -18,6 +18,8 @@ for dom in a b c; do
         --report "$OUT/eval/report-$dom.json" > "$OUT/eval/model-$dom.json"
     "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --wmf-radius 0 \
         > "$OUT/eval/nofilter-$dom.json"
+    "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --lr-fill \
+        > "$OUT/eval/lrfill-$dom.json"
     "$RUN" --json eval --model "$OUT/model-core" --data "$data" --format us3d --wmf-radius 0 \
         > "$OUT/eval/core-$dom.json"
     target/release/cbem baseline --data "$data" --format us3d --dmax 64 --json \
@@ -43,11 +45,12 @@ rows, res = [], {}
 for d in "abc":
     e = f"{out}/eval"
     model, core, zero = load(f"{e}/model-{d}.json"), load(f"{e}/core-{d}.json"), load(f"{e}/zero-{d}.json")
-    nofilter = load(f"{e}/nofilter-{d}.json")
+    nofilter, lrfill = load(f"{e}/nofilter-{d}.json"), load(f"{e}/lrfill-{d}.json")
     sg = load(f"{e}/sgbm-{d}.json")
     rep = load(f"{e}/report-{d}.json")
     auroc = rep["score"]["pooled"]["auroc"]
     r = {
+        "core + CBEM fine-tuning + post-filter with --lr-fill": m(lrfill),
         "core + CBEM fine-tuning + post-filter (the default)": m(model),
         "core + CBEM fine-tuning, no post-filter": m(nofilter),
         "core alone, no post-filter": m(core),
