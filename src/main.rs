@@ -510,8 +510,29 @@ fn run(cli: Cli) -> Result<()> {
                 return Ok(());
             }
             let argv: Vec<String> = std::env::args().collect();
-            let prov = serde_json::json!({"command": argv.join(" "), "threads": candle_core::utils::get_num_threads()});
-            cbem::fsutil::write_atomic(&out.join("provenance.json"), prov.to_string().as_bytes())?;
+            let this = serde_json::json!({"command": argv.join(" "), "threads": candle_core::utils::get_num_threads()});
+            // a resume keeps the command that started the run and appends its own
+            let prov_path = out.join("provenance.json");
+            let prev: Option<serde_json::Value> = if resume {
+                std::fs::read_to_string(&prov_path)
+                    .ok()
+                    .and_then(|t| serde_json::from_str(&t).ok())
+            } else {
+                None
+            };
+            let prov = match prev {
+                Some(mut p) if p.is_object() => {
+                    let done = cbem::train::steps_done(&out).unwrap_or(0);
+                    let entry = serde_json::json!({"command": this["command"], "threads": this["threads"], "from_step": done});
+                    match p.get_mut("resumed").and_then(|r| r.as_array_mut()) {
+                        Some(list) => list.push(entry),
+                        None => p["resumed"] = serde_json::json!([entry]),
+                    }
+                    p
+                }
+                _ => this,
+            };
+            cbem::fsutil::write_atomic(&prov_path, prov.to_string().as_bytes())?;
             let t = Instant::now();
             let opts = TrainOptions {
                 out: out.clone(),

@@ -497,6 +497,12 @@ pub(crate) fn step_bar(
     b
 }
 
+/// Steps recorded by the newest complete checkpoint of a run folder (None without one).
+pub fn steps_done(run: &Path) -> Option<usize> {
+    let latest: Latest = read_json(&run.join(files::LATEST)).ok()?;
+    Some(latest.step)
+}
+
 /// Trains the core model (or continues it with `opts.resume`).
 pub fn train(rc: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let tc = &rc.train;

@@ -188,3 +188,49 @@ fn a_second_run_into_a_finished_run_folder_is_refused_and_changes_nothing() {
     assert_fails(&o, "--resume");
     assert_eq!(std::fs::read(&weights).unwrap(), before);
 }
+
+#[test]
+fn resume_keeps_the_starting_command_in_the_provenance() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data);
+    let run = tmp.path().join("run");
+    let base = [
+        "train",
+        "--data",
+        s(&data),
+        "--preset",
+        "tiny",
+        "--steps",
+        "4",
+        "--epoch-steps",
+        "2",
+        "--crop",
+        "32",
+        "--batch",
+        "1",
+        "--quiet",
+        "--out",
+        s(&run),
+    ];
+    let mut first = base.to_vec();
+    first.extend(["--stop-after", "2", "--seed", "9"]);
+    let o = cbem(&first);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut again = base.to_vec();
+    again.push("--resume");
+    let o = cbem(&again);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let prov: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("provenance.json")).unwrap())
+            .unwrap();
+    let cmd = prov["command"].as_str().unwrap();
+    assert!(
+        cmd.contains("--seed 9") && !cmd.contains("--resume"),
+        "{prov}"
+    );
+    let resumed = prov["resumed"].as_array().unwrap();
+    assert_eq!(resumed.len(), 1, "{prov}");
+    assert_eq!(resumed[0]["from_step"], serde_json::json!(2));
+    assert!(resumed[0]["command"].as_str().unwrap().contains("--resume"));
+}
