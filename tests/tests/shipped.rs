@@ -47,8 +47,8 @@ fn shipped_tiny_model_loads_verifies_and_beats_zero() {
 /// the graph's output (`cbem-run eval --data samples/city-c --format us3d --wmf-radius 0`) and
 /// with the runner's default post-filter (`cbem-run eval --data samples/city-c --format us3d`),
 /// 2 threads.
-const DEFAULT_CARD_EPE: f64 = 1.2789;
-const DEFAULT_CARD_EPE_FILTERED: f64 = 1.1022;
+const DEFAULT_CARD_EPE: f64 = 1.1488;
+const DEFAULT_CARD_EPE_FILTERED: f64 = 1.0452;
 /// onnxruntime's kernels differ by CPU (AVX2 vs AVX-512 FMA) and thread count at the 1e-5 px
 /// level; the card rounds to 1e-3. 0.01 px absorbs both and still catches any change of weights,
 /// input normalisation or graph (those move the EPE by 0.05 px or more).
