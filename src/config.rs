@@ -286,6 +286,16 @@ pub struct LossConfig {
 }
 
 impl LossConfig {
+    /// Extends the per-stage weights and consistency thresholds to `n` outputs, repeating the
+    /// finest stage's value (an added full-resolution output is treated like the finest stage).
+    pub fn cover_outputs(&mut self, n: usize) {
+        for v in [&mut self.stage_weights, &mut self.occ_tau] {
+            if let Some(&last) = v.last() {
+                v.resize(v.len().max(n), last);
+            }
+        }
+    }
+
     /// The loss that applies at a training step: without the occlusion mask before
     /// `occlusion_from`.
     pub fn at_step(&self, step: usize) -> LossConfig {
@@ -486,6 +496,16 @@ mod tests {
         // absent from a configuration written before the switch existed
         let json = serde_json::to_string(&LossConfig::default()).unwrap();
         assert!(!json.contains("full_res_from"), "{json}");
+    }
+
+    #[test]
+    fn cover_outputs_repeats_the_finest_stage() {
+        let mut l = LossConfig::default();
+        l.cover_outputs(4);
+        assert_eq!(l.stage_weights, vec![0.5, 1.0, 2.0, 2.0]);
+        assert_eq!(l.occ_tau, vec![5.0, 2.0, 1.0, 1.0]);
+        l.cover_outputs(2);
+        assert_eq!(l.stage_weights.len(), 4);
     }
 
     #[test]

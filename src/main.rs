@@ -386,16 +386,8 @@ fn run(cli: Cli) -> Result<()> {
                 let mut train = TrainConfig::preset(&preset)?;
                 if full_refine.is_some() {
                     model.full_refine = full_refine;
-                    // the refined output is one more stage: it gets the finest stage's weight
-                    // and consistency threshold
-                    let n = model.stages + 1;
-                    for v in [&mut train.loss.stage_weights, &mut train.loss.occ_tau] {
-                        if let Some(&last) = v.last() {
-                            while v.len() < n {
-                                v.push(last);
-                            }
-                        }
-                    }
+                    // the refined output is one more stage
+                    train.loss.cover_outputs(model.stages + 1);
                 }
                 model.validate()?;
                 RunConfig {

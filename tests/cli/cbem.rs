@@ -35,6 +35,29 @@ fn synth(dir: &Path) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// `cbem train` of the tiny preset on `data` into `run`: 32 px crops, batch 1, `steps` steps,
+/// plus `extra` arguments.
+fn train_tiny(data: &Path, run: &Path, steps: &str, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "train",
+        "--data",
+        s(data),
+        "--preset",
+        "tiny",
+        "--steps",
+        steps,
+        "--crop",
+        "32",
+        "--batch",
+        "1",
+        "--quiet",
+        "--out",
+        s(run),
+    ];
+    args.extend_from_slice(extra);
+    cbem(&args)
+}
+
 #[test]
 fn missing_data_folder_is_one_line_and_leaves_no_run() {
     let tmp = tempfile::tempdir().unwrap();
@@ -97,22 +120,7 @@ fn truncated_image_fails_before_training_and_leaves_no_run() {
     let bytes = std::fs::read(&left).unwrap();
     std::fs::write(&left, &bytes[..bytes.len() / 3]).unwrap();
     let run = tmp.path().join("run");
-    let o = cbem(&[
-        "train",
-        "--data",
-        s(&data),
-        "--preset",
-        "tiny",
-        "--steps",
-        "2",
-        "--crop",
-        "32",
-        "--batch",
-        "1",
-        "--quiet",
-        "--out",
-        s(&run),
-    ]);
+    let o = train_tiny(&data, &run, "2", &[]);
     let name = left.file_name().unwrap().to_str().unwrap();
     assert_fails(&o, name);
     assert!(!run.exists(), "a failed run left {}", run.display());
@@ -135,22 +143,7 @@ fn export_of_a_missing_run_or_to_an_unwritable_place_fails_cleanly() {
     let data = tmp.path().join("data");
     synth(&data);
     let run = tmp.path().join("run");
-    let o = cbem(&[
-        "train",
-        "--data",
-        s(&data),
-        "--preset",
-        "tiny",
-        "--steps",
-        "2",
-        "--crop",
-        "32",
-        "--batch",
-        "1",
-        "--quiet",
-        "--out",
-        s(&run),
-    ]);
+    let o = train_tiny(&data, &run, "2", &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let file = tmp.path().join("file");
     std::fs::write(&file, b"x").unwrap();
@@ -164,27 +157,11 @@ fn a_second_run_into_a_finished_run_folder_is_refused_and_changes_nothing() {
     let data = tmp.path().join("data");
     synth(&data);
     let run = tmp.path().join("run");
-    let args = [
-        "train",
-        "--data",
-        s(&data),
-        "--preset",
-        "tiny",
-        "--steps",
-        "2",
-        "--crop",
-        "32",
-        "--batch",
-        "1",
-        "--quiet",
-        "--out",
-        s(&run),
-    ];
-    let o = cbem(&args);
+    let o = train_tiny(&data, &run, "2", &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let weights = run.join("model.safetensors");
     let before = std::fs::read(&weights).unwrap();
-    let o = cbem(&args);
+    let o = train_tiny(&data, &run, "2", &[]);
     assert_fails(&o, "--resume");
     assert_eq!(std::fs::read(&weights).unwrap(), before);
 }
@@ -195,31 +172,10 @@ fn resume_keeps_the_starting_command_in_the_provenance() {
     let data = tmp.path().join("data");
     synth(&data);
     let run = tmp.path().join("run");
-    let base = [
-        "train",
-        "--data",
-        s(&data),
-        "--preset",
-        "tiny",
-        "--steps",
-        "4",
-        "--epoch-steps",
-        "2",
-        "--crop",
-        "32",
-        "--batch",
-        "1",
-        "--quiet",
-        "--out",
-        s(&run),
-    ];
-    let mut first = base.to_vec();
-    first.extend(["--stop-after", "2", "--seed", "9"]);
-    let o = cbem(&first);
+    let first = ["--epoch-steps", "2", "--stop-after", "2", "--seed", "9"];
+    let o = train_tiny(&data, &run, "4", &first);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let mut again = base.to_vec();
-    again.push("--resume");
-    let o = cbem(&again);
+    let o = train_tiny(&data, &run, "4", &["--epoch-steps", "2", "--resume"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let prov: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("provenance.json")).unwrap())

@@ -44,8 +44,14 @@ pub fn write_untrained_run(run: &Path, preset: &str, seed: u64) -> anyhow::Resul
     };
     let (vm, _) = build_model(&rc.model)?;
     seeded_init(&vm, seed)?;
-    std::fs::write(run.join(files::CONFIG), serde_json::to_string_pretty(&rc)?)?;
-    let t: HashMap<_, _> = named_vars(&vm)
+    write_run(run, &rc, &vm)
+}
+
+/// Writes `rc` and the current values of `vm` as a finished run folder (config + final weights).
+pub fn write_run(run: &Path, rc: &RunConfig, vm: &candle_nn::VarMap) -> anyhow::Result<()> {
+    std::fs::create_dir_all(run)?;
+    std::fs::write(run.join(files::CONFIG), serde_json::to_string_pretty(rc)?)?;
+    let t: HashMap<_, _> = named_vars(vm)
         .into_iter()
         .map(|(k, v)| (k, v.as_tensor().clone()))
         .collect();

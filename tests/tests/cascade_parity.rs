@@ -182,11 +182,10 @@ fn exported_cascade_matches_candle_on_two_sizes() {
 #[test]
 fn exported_cascade_with_full_refinement_matches_candle() {
     use cbem::config::TrainConfig;
-    use cbem::train::{build_model, files, named_vars, save_tensors, RunConfig};
+    use cbem::train::{build_model, named_vars, RunConfig};
     let tmp = tempfile::tempdir().unwrap();
     let run = tmp.path().join("run");
     let out = tmp.path().join("model");
-    std::fs::create_dir_all(&run).unwrap();
     let mut model_cfg = ModelConfig::preset("tiny3").unwrap();
     model_cfg.full_refine = Some(8);
     let rc = RunConfig {
@@ -210,16 +209,7 @@ fn exported_cascade_with_full_refinement_matches_candle() {
     assert_eq!(zero, 0.0, "the refinement head must start at zero");
     head.set(&(Tensor::randn(0f32, 1., head.shape(), &Device::Cpu).unwrap() * 0.05).unwrap())
         .unwrap();
-    std::fs::write(
-        run.join(files::CONFIG),
-        serde_json::to_string_pretty(&rc).unwrap(),
-    )
-    .unwrap();
-    let t: std::collections::HashMap<_, _> = vars
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect();
-    save_tensors(&run.join(files::WEIGHTS), &t).unwrap();
+    cbem_tests::write_run(&run, &rc, &vm).unwrap();
     cbem::exporter::export_run(&run, &out, "tiny3-full").unwrap();
     let (_, _, model) = load_run(&run).unwrap();
     let env = cbem_tests::ort_env();
