@@ -16,6 +16,8 @@ for dom in a b c; do
     data="$OUT/data/test-$dom"
     "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d \
         --report "$OUT/eval/report-$dom.json" > "$OUT/eval/model-$dom.json"
+    "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --no-score-votes \
+        > "$OUT/eval/plain-$dom.json"
     "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --wmf-radius 0 \
         > "$OUT/eval/nofilter-$dom.json"
     "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --lr-fill \
@@ -46,12 +48,14 @@ for d in "abc":
     e = f"{out}/eval"
     model, core, zero = load(f"{e}/model-{d}.json"), load(f"{e}/core-{d}.json"), load(f"{e}/zero-{d}.json")
     nofilter, lrfill = load(f"{e}/nofilter-{d}.json"), load(f"{e}/lrfill-{d}.json")
+    plain = load(f"{e}/plain-{d}.json")
     sg = load(f"{e}/sgbm-{d}.json")
     rep = load(f"{e}/report-{d}.json")
     auroc = rep["score"]["pooled"]["auroc"]
     r = {
         "core + CBEM fine-tuning + post-filter with --lr-fill": m(lrfill),
-        "core + CBEM fine-tuning + post-filter (the default)": m(model),
+        "core + CBEM fine-tuning + post-filter, votes weighted by CBEM (the default)": m(model),
+        "core + CBEM fine-tuning + post-filter, plain votes (--no-score-votes)": m(plain),
         "core + CBEM fine-tuning, no post-filter": m(nofilter),
         "core alone, no post-filter": m(core),
         "SGBM": (sg["sgbm"]["filled"]["epe"], sg["sgbm"]["filled"]["d1_pct"], sg["sgbm"]["filled"]["bad1_pct"]),

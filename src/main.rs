@@ -98,6 +98,9 @@ enum Cmd {
         /// Override the smoothness weight of the unsupervised loss.
         #[arg(long)]
         w_smooth: Option<f32>,
+        /// Override the census weight of the unsupervised loss (0 turns the term off).
+        #[arg(long)]
+        w_census: Option<f32>,
         /// Override the pyramid factors of the appearance term, e.g. 1 or 1,2,4,8.
         #[arg(long, value_delimiter = ',')]
         loss_levels: Option<Vec<usize>>,
@@ -360,6 +363,7 @@ fn run(cli: Cli) -> Result<()> {
             stop_after,
             full_refine,
             w_smooth,
+            w_census,
             loss_levels,
             full_res_from,
             occlusion_from,
@@ -418,6 +422,9 @@ fn run(cli: Cli) -> Result<()> {
             }
             if let Some(v) = w_smooth {
                 tc.loss.w_sm = v;
+            }
+            if let Some(v) = w_census {
+                tc.loss.w_census = v;
             }
             if let Some(v) = loss_levels {
                 tc.loss.levels = v;

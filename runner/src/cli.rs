@@ -136,6 +136,11 @@ pub struct PostArgs {
     /// their look-alike neighbours; runs the model a second time on the mirrored pair.
     #[arg(long)]
     pub lr_fill: bool,
+    /// Give every pixel a full vote in the post-filter. By default, with a model that has a CBEM
+    /// graph, each vote is weighted by 1 - the pixel's CBEM score so that trusted neighbours
+    /// outvote doubtful ones.
+    #[arg(long = "no-score-votes", action = clap::ArgAction::SetFalse)]
+    pub score_votes: bool,
 }
 
 impl PostArgs {
@@ -162,6 +167,7 @@ impl PostArgs {
             radius: self.wmf_radius,
             sigma_rel: self.wmf_sigma,
             lr_support: self.lr_fill,
+            score_votes: self.score_votes,
         })
     }
 }
@@ -378,7 +384,7 @@ pub fn eval(
         .format
         .parse()
         .map_err(|e: cbem::Error| Error::Usage(format!("--format {}: {e}", a.format)))?;
-    let post = a.post.filter()?;
+    let mut post = a.post.filter()?;
     let dir = model_dir(a.model.as_deref())?;
     // list_pairs reports a missing folder and an empty listing itself.
     let pairs = list_pairs(&a.data, format)?;
@@ -396,6 +402,8 @@ pub fn eval(
     let lib = ortlib::locate(ort_lib)?;
     let env = ortlib::init(&lib)?;
     let mut engine = Engine::load(&env, &dir, threads)?;
+    // score votes need a CBEM score; the report says what was applied
+    post.score_votes &= engine.has_cbem();
     let load_ms = ms(t);
     let range = engine.manifest().disparity_range;
     let (dmin, dmax) = (a.dmin.unwrap_or(range.min), a.dmax.unwrap_or(range.max));
@@ -440,6 +448,7 @@ pub fn eval(
             &sample.left,
             &sample.right,
             disp,
+            Some(&sigma),
             None,
             post,
             threads,

@@ -20,15 +20,20 @@ pub struct WeightedMedian {
     /// Let only left-right consistent pixels (within 1 px) vote, so that occluded ones are
     /// filled from their look-alike neighbours; costs a second pass of the model per tile.
     pub lr_support: bool,
+    /// Weight each pixel's vote by 1 - its CBEM score (the predicted probability that its
+    /// disparity is off by more than 1 px), so that trusted neighbours outvote doubtful ones.
+    /// Applies only with a CBEM score; the core's sigma is not a probability.
+    pub score_votes: bool,
 }
 
 impl WeightedMedian {
-    /// The default: radius 7, sigma 0.25 std (chosen on held-out synthetic pairs; see the model
-    /// card).
+    /// The default: radius 7, sigma 0.25 std, votes weighted by the CBEM score where there is
+    /// one (chosen on held-out synthetic pairs; see the model card).
     pub const DEFAULT: WeightedMedian = WeightedMedian {
         radius: 7,
         sigma_rel: 0.25,
         lr_support: false,
+        score_votes: true,
     };
 
     /// Context a tile needs around its interior for the filter to give whole-image results.
@@ -48,15 +53,31 @@ impl WeightedMedian {
                 "weighted-median post-filter r {} px, sigma {} std{}",
                 p.radius,
                 p.sigma_rel,
-                if p.lr_support {
-                    ", left-right consistent support"
-                } else {
-                    ""
+                match (p.lr_support, p.score_votes) {
+                    (false, false) => "",
+                    (true, false) => ", left-right consistent support",
+                    (false, true) => ", votes weighted by 1 - CBEM score",
+                    (true, true) => ", left-right consistent support weighted by 1 - CBEM score",
                 }
             ),
             None => "no post-filter".into(),
         }
     }
+}
+
+/// The vote factors of [`WeightedMedian::score_votes`] for a CBEM score map: 1 - score, clamped
+/// to [0, 1]; a non-finite score (an invalid pixel) says nothing and keeps a full vote.
+pub fn score_votes(score: &[f32]) -> Vec<f32> {
+    score
+        .iter()
+        .map(|&q| {
+            if q.is_finite() {
+                1.0 - q.clamp(0.0, 1.0)
+            } else {
+                1.0
+            }
+        })
+        .collect()
 }
 
 const LUT: usize = 1024;
@@ -79,10 +100,11 @@ pub fn weighted_median(
 /// reach outside it); the rest of the plane is returned unchanged. A tile filters its interior
 /// this way, with its context margin as the windows' support.
 ///
-/// With `support` (one byte a pixel, 0 = do not use), only supported pixels vote: unsupported
-/// ones (left-right inconsistent, typically occluded) are filled from the neighbours that look
-/// like them, so an occluded strip of background takes the background's disparity whichever
-/// side of the occluder it lies on, with no rule about the sign of the disparity.
+/// With `votes` (a factor per pixel, 0 = does not vote), each pixel's vote is scaled by it:
+/// pixels without a vote (left-right inconsistent, typically occluded) are filled from the
+/// neighbours that look like them, so an occluded strip of background takes the background's
+/// disparity whichever side of the occluder it lies on, with no rule about the sign of the
+/// disparity; a fractional factor (1 - CBEM score) lets trusted pixels outvote doubtful ones.
 pub fn weighted_median_in(
     disp: &Plane,
     guide: &Plane,
@@ -90,10 +112,10 @@ pub fn weighted_median_in(
     guide_std: f32,
     threads: usize,
     (rx0, rx1, ry0, ry1): (usize, usize, usize, usize),
-    support: Option<&[u8]>,
+    votes: Option<&[f32]>,
 ) -> Plane {
     assert_eq!((disp.width, disp.height), (guide.width, guide.height));
-    if let Some(s) = support {
+    if let Some(s) = votes {
         assert_eq!(s.len(), disp.data.len());
     }
     assert!(rx0 <= rx1 && rx1 <= disp.width && ry0 <= ry1 && ry1 <= disp.height);
@@ -151,7 +173,7 @@ pub fn weighted_median_in(
                         let row = yy as usize * w;
                         let drow = &disp.data[row + xa..=row + xb];
                         let grow = &guide.data[row + xa..=row + xb];
-                        match support {
+                        match votes {
                             None => {
                                 for (&v, &g) in drow.iter().zip(grow) {
                                     let wt = weight(g - g0);
@@ -164,8 +186,8 @@ pub fn weighted_median_in(
                             Some(sup) => {
                                 let srow = &sup[row + xa..=row + xb];
                                 for ((&v, &g), &m) in drow.iter().zip(grow).zip(srow) {
-                                    let wt = weight(g - g0);
-                                    if wt > 0.0 && m != 0 && ok(v) {
+                                    let wt = weight(g - g0) * m;
+                                    if wt > 0.0 && ok(v) {
                                         buf.push((v, wt));
                                         total += wt;
                                     }
@@ -232,14 +254,16 @@ fn select_weighted(buf: &mut [(f32, f32)], mut target: f32) -> Option<f32> {
 /// Post-filters the left disparity `disp` of the pair (`left`, `right`) as `p` says, over
 /// `region` (None: everywhere). With `p.lr_support` it first runs `engine` on the mirrored,
 /// swapped pair (with the swapped `stats`) for the right view's disparity and lets only the
-/// left-right consistent pixels vote. `stats` also gives the guide's scale (the left std);
-/// without it the left view's own std is used.
+/// left-right consistent pixels vote. With `p.score_votes` and a CBEM `score` (same size as
+/// `disp`), votes are weighted by 1 - score. `stats` also gives the guide's scale (the left
+/// std); without it the left view's own std is used.
 #[allow(clippy::too_many_arguments)]
 pub fn filter_pair(
     engine: &mut crate::model::Engine,
     left: &Plane,
     right: &Plane,
     disp: Plane,
+    score: Option<&Plane>,
     stats: Option<(crate::model::ViewStats, crate::model::ViewStats)>,
     p: WeightedMedian,
     threads: usize,
@@ -249,18 +273,22 @@ pub fn filter_pair(
         return Ok(disp);
     }
     let guide_std = stats.map_or_else(|| plane_std(left), |(a, _)| a.std);
-    let support = if p.lr_support {
+    let mut votes: Option<Vec<f32>> = None;
+    if p.lr_support {
         let (dr, _) =
             engine.run_with_stats(&flip_x(right), &flip_x(left), stats.map(|(a, b)| (b, a)))?;
         // flipped back it is the right view's disparity with the left view's sign
-        Some(crate::scene::lr_check(
-            &disp.data,
-            &flip_x(&dr).data,
-            disp.width,
-        ))
-    } else {
-        None
-    };
+        let mask = crate::scene::lr_check(&disp.data, &flip_x(&dr).data, disp.width);
+        votes = Some(mask.into_iter().map(f32::from).collect());
+    }
+    if let Some(s) = score.filter(|_| p.score_votes) {
+        assert_eq!(s.data.len(), disp.data.len());
+        let sv = score_votes(&s.data);
+        votes = Some(match votes {
+            None => sv,
+            Some(v) => v.iter().zip(&sv).map(|(a, b)| a * b).collect(),
+        });
+    }
     let region = region.unwrap_or((0, disp.width, 0, disp.height));
     Ok(weighted_median_in(
         &disp,
@@ -269,7 +297,7 @@ pub fn filter_pair(
         guide_std,
         threads,
         region,
-        support.as_deref(),
+        votes.as_deref(),
     ))
 }
 
@@ -454,7 +482,9 @@ mod tests {
                     .map(|i| if occ(i % w) || strip(i % w) { 6.0 } else { 1.0 })
                     .collect(),
             );
-            let sup: Vec<u8> = (0..w * h).map(|i| u8::from(!strip(i % w))).collect();
+            let sup: Vec<f32> = (0..w * h)
+                .map(|i| if strip(i % w) { 0.0 } else { 1.0 })
+                .collect();
             let p = WeightedMedian {
                 radius: 4,
                 ..WeightedMedian::DEFAULT
@@ -471,6 +501,49 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// A band of doubtful pixels (score 0.9) that look like their neighbours but carry a wrong
+    /// value wins the unweighted 3x3 median at its edge column (6 of 9 votes) yet loses there
+    /// once the votes are weighted by 1 - score.
+    #[test]
+    fn doubtful_votes_are_outvoted_by_trusted_ones() {
+        let (w, h) = (9, 5);
+        let guide = Plane::new(w, h, vec![0.5; w * h]);
+        // columns 3..=5 hold 7 (doubtful), the rest 1 (trusted)
+        let bad = |x: usize| (3..=5).contains(&x);
+        let disp = Plane::new(
+            w,
+            h,
+            (0..w * h)
+                .map(|i| if bad(i % w) { 7.0 } else { 1.0 })
+                .collect(),
+        );
+        let score: Vec<f32> = (0..w * h)
+            .map(|i| if bad(i % w) { 0.9 } else { 0.05 })
+            .collect();
+        let p = WeightedMedian {
+            radius: 1,
+            ..WeightedMedian::DEFAULT
+        };
+        let all = (0, w, 0, h);
+        let plain = weighted_median_in(&disp, &guide, p, 0.1, 1, all, None);
+        let votes = score_votes(&score);
+        let voted = weighted_median_in(&disp, &guide, p, 0.1, 1, all, Some(&votes));
+        let at = 2 * w + 4; // centre of the doubtful band
+        assert_eq!(plain.data[at], 7.0);
+        // the band's edge columns see 3 trusted votes of 0.95 against 6 of 0.1
+        assert_eq!(voted.data[2 * w + 3], 1.0);
+        assert_eq!(voted.data[2 * w + 5], 1.0);
+        // its centre sees no trusted pixel: a window of doubtful votes keeps its value
+        assert_eq!(voted.data[at], 7.0);
+        assert_eq!(plain.data[2 * w + 3], 7.0);
+    }
+
+    #[test]
+    fn score_votes_clamp_and_keep_a_full_vote_without_a_score() {
+        let v = score_votes(&[0.0, 0.25, 1.0, 1.5, -0.5, f32::NAN, f32::INFINITY]);
+        assert_eq!(v, vec![1.0, 0.75, 0.0, 0.0, 1.0, 1.0, 1.0]);
     }
 
     /// The result does not depend on the number of threads.

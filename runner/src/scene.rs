@@ -485,7 +485,9 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
         };
     let scene_stats = use_stats.then_some((left_stats, right_stats));
     let flipped_stats = scene_stats.map(|(l, r)| (r, l));
-    let post = job.post;
+    let mut post = job.post;
+    // score votes need a CBEM score; the report says what was applied
+    post.score_votes &= score_is_cbem;
     let mut model = |l: &Plane, r: &Plane, st: Option<(ViewStats, ViewStats)>, interior| {
         let (d, s) = engine.run_with_stats(l, r, st)?;
         let d = crate::postfilter::filter_pair(
@@ -493,6 +495,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
             l,
             r,
             d,
+            Some(&s),
             st,
             post,
             threads,
@@ -658,7 +661,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
         shift,
         tile: plan.tile,
         margin: plan.margin,
-        post_filter: job.post.active(),
+        post_filter: post.active(),
         tiles: runs,
         scene_stats,
         invalid_pixels: invalid,

@@ -428,6 +428,8 @@ fn lr_fill_runs_the_mirrored_pass_and_keeps_a_consistent_map() {
     );
     let doc: serde_json::Value = serde_json::from_slice(&res.stdout).unwrap();
     assert_eq!(doc["post_filter"]["lr_support"], serde_json::json!(true));
+    // the fixture has no CBEM graph, so no score weights the votes, and the report says so
+    assert_eq!(doc["post_filter"]["score_votes"], serde_json::json!(false));
     // the fixture's constant map is consistent from both sides, so the filter keeps it
     let disp = read_disparity(&out).unwrap();
     assert!(disp.data.iter().all(|&v| v == FIXTURE_DISP));

@@ -44,11 +44,12 @@ fn shipped_tiny_model_loads_verifies_and_beats_zero() {
 }
 
 /// EPE of `models/default` on the two bundled `samples/city-c` pairs, as its model card states:
-/// the graph's output (`cbem-run eval --data samples/city-c --format us3d --wmf-radius 0`) and
-/// with the runner's default post-filter (`cbem-run eval --data samples/city-c --format us3d`),
-/// 2 threads.
+/// the graph's output (`cbem-run eval --data samples/city-c --format us3d --wmf-radius 0`), with
+/// the runner's default post-filter, whose votes CBEM's score weights (`cbem-run eval --data
+/// samples/city-c --format us3d`), and with plain votes (`... --no-score-votes`), 2 threads.
 const DEFAULT_CARD_EPE: f64 = 1.1488;
-const DEFAULT_CARD_EPE_FILTERED: f64 = 1.0452;
+const DEFAULT_CARD_EPE_FILTERED: f64 = 1.0088;
+const DEFAULT_CARD_EPE_FILTERED_PLAIN: f64 = 1.0452;
 /// onnxruntime's kernels differ by CPU (AVX2 vs AVX-512 FMA) and thread count at the 1e-5 px
 /// level; the card rounds to 1e-3. 0.01 px absorbs both and still catches any change of weights,
 /// input normalisation or graph (those move the EPE by 0.05 px or more).
@@ -77,6 +78,7 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
     let (dmin, dmax) = (m.disparity_range.min, m.disparity_range.max);
     let mut st = DispStats::default();
     let mut st_f = DispStats::default();
+    let mut st_p = DispStats::default();
     let pairs = cbem::data::dataset::list_pairs(
         &root.join("samples/city-c"),
         cbem::data::dataset::Format::Us3d,
@@ -90,14 +92,39 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         let gt = s.disp.unwrap();
         st.accumulate(&d.data, &gt.data, dmin, dmax);
         let post = cbem_runner::postfilter::WeightedMedian::DEFAULT;
+        let plain = cbem_runner::postfilter::WeightedMedian {
+            score_votes: false,
+            ..post
+        };
         let std = cbem_runner::postfilter::plane_std(&s.left);
-        let f = cbem_runner::postfilter::weighted_median(&d, &s.left, post, std, 2);
+        let p = cbem_runner::postfilter::weighted_median(&d, &s.left, plain, std, 2);
+        st_p.accumulate(&p.data, &gt.data, dmin, dmax);
+        // what the runner does: the pair's CBEM score weights the votes
+        let f = cbem_runner::postfilter::filter_pair(
+            &mut engine,
+            &s.left,
+            &s.right,
+            d.clone(),
+            Some(&score),
+            None,
+            post,
+            2,
+            None,
+        )
+        .unwrap();
         st_f.accumulate(&f.data, &gt.data, dmin, dmax);
     }
     eprintln!(
-        "shipped default on samples/city-c: EPE {:.4}, post-filtered {:.4}",
+        "shipped default on samples/city-c: EPE {:.4}, post-filtered {:.4} (plain votes {:.4})",
         st.epe(),
-        st_f.epe()
+        st_f.epe(),
+        st_p.epe()
+    );
+    assert!(
+        (st_p.epe() - DEFAULT_CARD_EPE_FILTERED_PLAIN).abs() <= DEFAULT_MARGIN,
+        "post-filtered EPE with plain votes {:.4} vs the model card's \
+         {DEFAULT_CARD_EPE_FILTERED_PLAIN}",
+        st_p.epe()
     );
     assert!(
         (st_f.epe() - DEFAULT_CARD_EPE_FILTERED).abs() <= DEFAULT_MARGIN,
