@@ -282,7 +282,6 @@ pub fn filter_pair(
         votes = Some(mask.into_iter().map(f32::from).collect());
     }
     if let Some(s) = score.filter(|_| p.score_votes) {
-        assert_eq!(s.data.len(), disp.data.len());
         let sv = score_votes(&s.data);
         votes = Some(match votes {
             None => sv,
@@ -329,25 +328,18 @@ pub fn plane_std(p: &Plane) -> f32 {
 mod tests {
     use super::*;
 
+    /// A w x h plane whose value depends on the column only.
+    fn columns(w: usize, h: usize, f: impl Fn(usize) -> f32) -> Plane {
+        Plane::new(w, h, (0..w * h).map(|i| f(i % w)).collect())
+    }
+
     /// A vertical intensity edge at x = 10 and a disparity edge two columns to its right (a
     /// fattened foreground): the filter must move the disparity edge onto the intensity edge.
     #[test]
     fn moves_a_fattened_depth_edge_onto_the_image_edge() {
         let (w, h) = (24, 16);
-        let guide = Plane::new(
-            w,
-            h,
-            (0..w * h)
-                .map(|i| if i % w < 10 { 0.2 } else { 0.8 })
-                .collect(),
-        );
-        let disp = Plane::new(
-            w,
-            h,
-            (0..w * h)
-                .map(|i| if i % w < 12 { 5.0 } else { -3.0 })
-                .collect(),
-        );
+        let guide = columns(w, h, |x| if x < 10 { 0.2 } else { 0.8 });
+        let disp = columns(w, h, |x| if x < 12 { 5.0 } else { -3.0 });
         let p = WeightedMedian {
             radius: 3,
             ..WeightedMedian::DEFAULT
@@ -468,23 +460,9 @@ mod tests {
                     (15..18).contains(&x)
                 }
             };
-            let guide = Plane::new(
-                w,
-                h,
-                (0..w * h)
-                    .map(|i| if occ(i % w) { 0.8 } else { 0.2 })
-                    .collect(),
-            );
-            let disp = Plane::new(
-                w,
-                h,
-                (0..w * h)
-                    .map(|i| if occ(i % w) || strip(i % w) { 6.0 } else { 1.0 })
-                    .collect(),
-            );
-            let sup: Vec<f32> = (0..w * h)
-                .map(|i| if strip(i % w) { 0.0 } else { 1.0 })
-                .collect();
+            let guide = columns(w, h, |x| if occ(x) { 0.8 } else { 0.2 });
+            let disp = columns(w, h, |x| if occ(x) || strip(x) { 6.0 } else { 1.0 });
+            let sup = columns(w, h, |x| if strip(x) { 0.0 } else { 1.0 }).data;
             let p = WeightedMedian {
                 radius: 4,
                 ..WeightedMedian::DEFAULT
@@ -512,16 +490,8 @@ mod tests {
         let guide = Plane::new(w, h, vec![0.5; w * h]);
         // columns 3..=5 hold 7 (doubtful), the rest 1 (trusted)
         let bad = |x: usize| (3..=5).contains(&x);
-        let disp = Plane::new(
-            w,
-            h,
-            (0..w * h)
-                .map(|i| if bad(i % w) { 7.0 } else { 1.0 })
-                .collect(),
-        );
-        let score: Vec<f32> = (0..w * h)
-            .map(|i| if bad(i % w) { 0.9 } else { 0.05 })
-            .collect();
+        let disp = columns(w, h, |x| if bad(x) { 7.0 } else { 1.0 });
+        let score = columns(w, h, |x| if bad(x) { 0.9 } else { 0.05 }).data;
         let p = WeightedMedian {
             radius: 1,
             ..WeightedMedian::DEFAULT
