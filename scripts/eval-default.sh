@@ -16,13 +16,15 @@ for dom in a b c; do
     data="$OUT/data/test-$dom"
     "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d \
         --report "$OUT/eval/report-$dom.json" > "$OUT/eval/model-$dom.json"
-    "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --no-score-votes \
+    "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --scales 1 \
+        > "$OUT/eval/single-$dom.json"
+    "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --scales 1 --no-score-votes \
         > "$OUT/eval/plain-$dom.json"
-    "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --wmf-radius 0 \
-        > "$OUT/eval/nofilter-$dom.json"
-    "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --lr-fill \
+    "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --scales 1 --wmf-radius 0 \
+        --report "$OUT/eval/report-single-$dom.json" > "$OUT/eval/nofilter-$dom.json"
+    "$RUN" --json eval --model "$MODEL" --data "$data" --format us3d --scales 1 --lr-fill \
         > "$OUT/eval/lrfill-$dom.json"
-    "$RUN" --json eval --model "$OUT/model-core" --data "$data" --format us3d --wmf-radius 0 \
+    "$RUN" --json eval --model "$OUT/model-core" --data "$data" --format us3d --scales 1 --wmf-radius 0 \
         > "$OUT/eval/core-$dom.json"
     target/release/cbem baseline --data "$data" --format us3d --dmax 64 --json \
         > "$OUT/eval/zero-$dom.json"
@@ -48,25 +50,28 @@ for d in "abc":
     e = f"{out}/eval"
     model, core, zero = load(f"{e}/model-{d}.json"), load(f"{e}/core-{d}.json"), load(f"{e}/zero-{d}.json")
     nofilter, lrfill = load(f"{e}/nofilter-{d}.json"), load(f"{e}/lrfill-{d}.json")
-    plain = load(f"{e}/plain-{d}.json")
+    plain, single = load(f"{e}/plain-{d}.json"), load(f"{e}/single-{d}.json")
     sg = load(f"{e}/sgbm-{d}.json")
     rep = load(f"{e}/report-{d}.json")
     auroc = rep["score"]["pooled"]["auroc"]
+    auroc_single = load(f"{e}/report-single-{d}.json")["score"]["pooled"]["auroc"]
     r = {
-        "core + CBEM fine-tuning + post-filter with --lr-fill": m(lrfill),
-        "core + CBEM fine-tuning + post-filter, votes weighted by CBEM (the default)": m(model),
-        "core + CBEM fine-tuning + post-filter, plain votes (--no-score-votes)": m(plain),
-        "core + CBEM fine-tuning, no post-filter": m(nofilter),
+        "core at scales 1 and 2 fused by the post-filter, votes weighted by CBEM (the default)": m(model),
+        "scale 1 only (--scales 1): post-filter, votes weighted by CBEM": m(single),
+        "scale 1, post-filter with plain votes (--scales 1 --no-score-votes)": m(plain),
+        "scale 1, post-filter with --lr-fill": m(lrfill),
+        "scale 1, no post-filter (the graph's output)": m(nofilter),
         "core alone, no post-filter": m(core),
         "SGBM": (sg["sgbm"]["filled"]["epe"], sg["sgbm"]["filled"]["d1_pct"], sg["sgbm"]["filled"]["bad1_pct"]),
         "SGBM + WLS": (sg["sgbm_wls"]["filled"]["epe"], sg["sgbm_wls"]["filled"]["d1_pct"], sg["sgbm_wls"]["filled"]["bad1_pct"]),
         "constant zero": m(zero),
     }
-    res[d] = {"metrics": r, "auroc": auroc}
+    res[d] = {"metrics": r, "auroc": auroc, "auroc_single_unfiltered": auroc_single}
     for k, (a, b, c) in r.items():
         rows.append(f"| {names[d]} | {k} | {a:.3f} | {b:.2f} | {c:.2f} |")
     if auroc is not None:
-        rows.append(f"| {names[d]} | CBEM score AUROC (error > 1 px) | {auroc:.3f} | | |")
+        rows.append(f"| {names[d]} | CBEM score AUROC (error > 1 px), default output | {auroc:.3f} | | |")
+        rows.append(f"| {names[d]} | CBEM score AUROC, scale 1 unfiltered output | {auroc_single:.3f} | | |")
 md = "| test pairs (12 x 256^2 each) | method | EPE px | D1 % | bad1 % |\n|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
 open(f"{out}/results.md", "w").write(md)
 json.dump(res, open(f"{out}/results.json", "w"), indent=1)

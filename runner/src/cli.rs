@@ -116,6 +116,13 @@ pub struct InferArgs {
     /// graph has the `left_stats`/`right_stats` inputs (older graphs are run as before).
     #[arg(long, value_enum, default_value_t = scene::SceneStats::Auto)]
     pub scene_stats: scene::SceneStats,
+    /// Input scales the core runs at, fused by the post-filter: a list such as 1 or 1,2 (the first
+    /// is the base run), or auto = 1,2 for a model with a CBEM graph (its score weighs the
+    /// scales' votes) and 1 otherwise. A scale s > 1 runs the core on views upsampled by s
+    /// (finer depth edges, 1/s of the range, s^2 the time) and is only used where the base run's
+    /// disparities lie well inside that range; see the model card for its measured effect.
+    #[arg(long, value_name = "LIST", default_value = "auto")]
+    pub scales: crate::fusion::ScaleChoice,
     /// Post-filter.
     #[command(flatten)]
     pub post: PostArgs,
@@ -126,7 +133,8 @@ pub struct InferArgs {
 pub struct PostArgs {
     /// Radius of the edge-aware weighted-median post-filter guided by the reference view
     /// (window 2r + 1); 0 turns it off. It moves depth edges onto intensity edges; see the model
-    /// card for its measured effect. The score is that of the unfiltered disparity.
+    /// card for its measured effect. With one scale the score is that of the unfiltered
+    /// disparity; with fused scales CBEM scores the fused disparity.
     #[arg(long, value_name = "PX", default_value_t = crate::postfilter::WeightedMedian::DEFAULT.radius)]
     pub wmf_radius: usize,
     /// Intensity scale of the post-filter's weights, in standard deviations of the reference view.
@@ -197,6 +205,13 @@ pub struct EvalArgs {
     /// the score (sigma) against |err| > 1 px, to this JSON file.
     #[arg(long, value_name = "REPORT.json")]
     pub report: Option<PathBuf>,
+    /// Input scales the core runs at, fused by the post-filter: a list such as 1 or 1,2 (the first
+    /// is the base run), or auto = 1,2 for a model with a CBEM graph (its score weighs the
+    /// scales' votes) and 1 otherwise. A scale s > 1 runs the core on views upsampled by s
+    /// (finer depth edges, 1/s of the range, s^2 the time) and is only used where the base run's
+    /// disparities lie well inside that range; see the model card for its measured effect.
+    #[arg(long, value_name = "LIST", default_value = "auto")]
+    pub scales: crate::fusion::ScaleChoice,
     /// Post-filter.
     #[command(flatten)]
     pub post: PostArgs,
@@ -296,6 +311,7 @@ pub fn infer(
         margin: a.margin,
         scene_stats: a.scene_stats,
         post: a.post.filter()?,
+        scales: a.scales.clone(),
         progress,
     };
     scene::infer(&job, ort_lib, threads)
@@ -332,6 +348,11 @@ pub struct EvalSummary {
     pub load_ms: f64,
     /// The post-filter applied to every disparity (None: none).
     pub post_filter: Option<crate::postfilter::WeightedMedian>,
+    /// Input scales the core ran at (the base first; see `--scales`).
+    pub scales: Vec<usize>,
+    /// Pairs on which a scale beyond the base was used (the others' disparities did not fit
+    /// its range).
+    pub fused_pairs: usize,
     /// Mean inference time per pair in milliseconds (graph run and post-filter).
     pub ms_per_pair: f64,
     /// Inference throughput in megapixels per second over all pairs.
@@ -341,7 +362,7 @@ pub struct EvalSummary {
 impl EvalSummary {
     fn text(&self) -> String {
         format!(
-            "{} pair(s) from {} ({}), range [{}, {}), model {}, {}\n{}mean/image bad1 {:.2} %\ntime: load {:.1} ms, {:.1} ms per pair, {:.2} Mpx/s, {} thread(s)\n",
+            "{} pair(s) from {} ({}), range [{}, {}), model {}, {}, {}\n{}mean/image bad1 {:.2} %\ntime: load {:.1} ms, {:.1} ms per pair, {:.2} Mpx/s, {} thread(s)\n",
             self.pairs,
             self.data.display(),
             self.format,
@@ -349,6 +370,7 @@ impl EvalSummary {
             self.range.1,
             self.model.display(),
             crate::postfilter::WeightedMedian::describe(self.post_filter),
+            crate::fusion::describe(&self.scales, self.fused_pairs, self.pairs, "pairs"),
             self.metrics.table(),
             100.0 * self.mean_per_image_bad1,
             self.load_ms,
@@ -404,9 +426,14 @@ pub fn eval(
     let mut engine = Engine::load(&env, &dir, threads)?;
     // score votes need a CBEM score; the report says what was applied
     post.score_votes &= engine.has_cbem();
+    let scales = a.scales.resolve(engine.has_cbem());
     let load_ms = ms(t);
     let range = engine.manifest().disparity_range;
-    let (dmin, dmax) = (a.dmin.unwrap_or(range.min), a.dmax.unwrap_or(range.max));
+    let base_range = engine.range_at(scales[0]);
+    let (dmin, dmax) = (
+        a.dmin.unwrap_or(base_range.0),
+        a.dmax.unwrap_or(base_range.1),
+    );
     if dmin >= dmax {
         return Err(Error::Usage(format!(
             "evaluated range [{dmin}, {dmax}) is empty"
@@ -422,6 +449,7 @@ pub fn eval(
     let mut per_image_score = Vec::new();
     let (mut all_score, mut all_pred, mut all_gt) = (Vec::new(), Vec::new(), Vec::new());
     let (mut infer_ms, mut pixels) = (0.0, 0usize);
+    let mut fused_pairs = 0usize;
     for pair in &pairs {
         bar.set_message(pair.name.clone());
         let sample = load_sample(pair)?;
@@ -442,18 +470,18 @@ pub fn eval(
             .into());
         }
         let t = Instant::now();
-        let (disp, sigma) = engine.run(&sample.left, &sample.right)?;
-        let mut disp = crate::postfilter::filter_pair(
+        let pred = crate::fusion::predict(
             &mut engine,
             &sample.left,
             &sample.right,
-            disp,
-            Some(&sigma),
             None,
+            &scales,
             post,
             threads,
             None,
         )?;
+        fused_pairs += usize::from(!pred.fused.is_empty());
+        let (mut disp, sigma) = (pred.disp, pred.score);
         infer_ms += ms(t);
         pixels += disp.width * disp.height;
         // Metrics see the raw output: they count a non-finite prediction as an error, whereas
@@ -526,6 +554,8 @@ pub fn eval(
         metrics,
         load_ms,
         post_filter: post.active(),
+        scales,
+        fused_pairs,
         ms_per_pair: infer_ms / pairs.len() as f64,
         mpx_per_s: mpx_per_s(pixels, infer_ms),
     })

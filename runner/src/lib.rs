@@ -9,10 +9,12 @@
 pub mod cli;
 pub mod dev;
 pub mod error;
+pub mod fusion;
 pub mod model;
 pub mod ortlib;
 pub mod postfilter;
 pub mod preview;
+pub mod resample;
 pub mod scene;
 pub mod stream;
 pub mod tiffout;

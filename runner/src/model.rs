@@ -205,6 +205,14 @@ impl Engine {
         &self.dir
     }
 
+    /// The disparity range [min, max) in input pixels the core can answer on views upsampled by
+    /// `scale` (its manifest range / `scale`).
+    pub fn range_at(&self, scale: usize) -> (f32, f32) {
+        let r = self.manifest.disparity_range;
+        let s = scale.max(1) as f32;
+        (r.min / s, r.max / s)
+    }
+
     /// Runs the core graph on one pair of intensity planes and returns (disparity, error score),
     /// both the size of the input, disparity signed in pixels of the left view. The score is the
     /// CBEM graph's probability of an error > 1 px when the model has one (see
@@ -223,6 +231,40 @@ impl Engine {
         right: &Plane,
         stats: Option<(ViewStats, ViewStats)>,
     ) -> Result<(Plane, Plane)> {
+        self.run_scaled(left, right, stats, 1)
+    }
+
+    /// [`Engine::run_with_stats`] with the core graph run on the views upsampled by the integer
+    /// `scale` (bicubic, [`crate::resample`]); its disparity and sigma come back as the mean of
+    /// each scale x scale block divided by `scale`, in pixels of the input. The CBEM graph then
+    /// scores them at the input's size, as it was trained. The disparities the core can answer
+    /// shrink to its range / `scale` (see [`Engine::range_at`]).
+    pub fn run_scaled(
+        &mut self,
+        left: &Plane,
+        right: &Plane,
+        stats: Option<(ViewStats, ViewStats)>,
+        scale: usize,
+    ) -> Result<(Plane, Plane)> {
+        let (disparity, sigma) = self.core_scaled(left, right, stats, scale)?;
+        match self.cbem_score(left, right, &disparity, &sigma)? {
+            Some(score) => Ok((disparity, score)),
+            None => Ok((disparity, sigma)),
+        }
+    }
+
+    /// The core graph's (disparity, sigma) for the pair at input `scale`, without CBEM: the
+    /// first half of [`Engine::run_scaled`].
+    pub fn core_scaled(
+        &mut self,
+        left: &Plane,
+        right: &Plane,
+        stats: Option<(ViewStats, ViewStats)>,
+        scale: usize,
+    ) -> Result<(Plane, Plane)> {
+        if scale == 0 {
+            return Err(Error::Usage("a scale must be a positive integer".into()));
+        }
         if (left.width, left.height) != (right.width, right.height) {
             return Err(cbem::Error::SizeMismatch {
                 what: "left and right views".into(),
@@ -246,10 +288,20 @@ impl Engine {
                 "plane data does not match its {w}x{h} size"
             )));
         }
-        let shape = [1usize, 1, h, w];
-        let lt = TensorRef::from_array_view((shape, left.data.as_slice()))
+        use std::borrow::Cow;
+        let (lu, ru) = if scale > 1 {
+            (
+                Cow::Owned(crate::resample::upsample_cubic(left, scale)),
+                Cow::Owned(crate::resample::upsample_cubic(right, scale)),
+            )
+        } else {
+            (Cow::Borrowed(left), Cow::Borrowed(right))
+        };
+        let (cw, ch) = (w * scale, h * scale);
+        let core_shape = [1usize, 1, ch, cw];
+        let lt = TensorRef::from_array_view((core_shape, lu.data.as_slice()))
             .map_err(|e| Error::ort("preparing the left input", e))?;
-        let rt = TensorRef::from_array_view((shape, right.data.as_slice()))
+        let rt = TensorRef::from_array_view((core_shape, ru.data.as_slice()))
             .map_err(|e| Error::ort("preparing the right input", e))?;
         let stats = stats
             .filter(|_| self.has_stats)
@@ -265,7 +317,10 @@ impl Engine {
         let dir = self.dir.clone();
         let outputs = self.session.run(inputs).map_err(|e| {
             Error::ort(
-                format!("model {}: running the core graph on {w}x{h}", dir.display()),
+                format!(
+                    "model {}: running the core graph on {cw}x{ch}",
+                    dir.display()
+                ),
                 e,
             )
         })?;
@@ -279,26 +334,56 @@ impl Engine {
                     e,
                 )
             })?;
-            if arr.shape() != shape {
+            if arr.shape() != core_shape {
                 return Err(Error::model(
                     &dir,
                     format!(
-                        "output {name:?} has shape {:?}, the contract wants {shape:?}",
+                        "output {name:?} has shape {:?}, the contract wants {core_shape:?}",
                         arr.shape()
                     ),
                 ));
             }
             Ok(Plane {
-                width: w,
-                height: h,
+                width: cw,
+                height: ch,
                 data: arr.iter().copied().collect(),
             })
         };
-        let disparity = extract(OUTPUTS[0])?;
-        let sigma = extract(OUTPUTS[1])?;
+        let mut disparity = extract(OUTPUTS[0])?;
+        let mut sigma = extract(OUTPUTS[1])?;
         drop(outputs);
+        drop((lu, ru));
+        if scale > 1 {
+            let gain = 1.0 / scale as f32;
+            disparity = crate::resample::downsample_mean(&disparity, scale, gain);
+            sigma = crate::resample::downsample_mean(&sigma, scale, gain);
+        }
+        Ok((disparity, sigma))
+    }
+
+    /// CBEM's score of `disparity` (with the core's `sigma`) for the pair, all at the input's
+    /// size; None for a model without a CBEM graph. Run apart from the core, it also scores a
+    /// disparity the runner changed after the core, such as a fused one.
+    pub fn cbem_score(
+        &mut self,
+        left: &Plane,
+        right: &Plane,
+        disparity: &Plane,
+        sigma: &Plane,
+    ) -> Result<Option<Plane>> {
+        let (w, h) = (left.width, left.height);
+        for p in [right, disparity, sigma] {
+            if (p.width, p.height) != (w, h) || p.data.len() != w * h {
+                return Err(Error::Usage(format!(
+                    "CBEM inputs must all be {w}x{h}, got a {}x{} plane",
+                    p.width, p.height
+                )));
+            }
+        }
+        let shape = [1usize, 1, h, w];
+        let dir = self.dir.clone();
         let Some(cb) = self.cbem.as_mut() else {
-            return Ok((disparity, sigma));
+            return Ok(None);
         };
         fn tensor<'a>(p: &'a Plane, shape: [usize; 4]) -> Result<TensorRef<'a, f32>> {
             TensorRef::from_array_view((shape, p.data.as_slice()))
@@ -307,8 +392,8 @@ impl Engine {
         let inputs = ort::inputs![
             "left" => tensor(left, shape)?,
             "right" => tensor(right, shape)?,
-            "disparity" => tensor(&disparity, shape)?,
-            "sigma" => tensor(&sigma, shape)?,
+            "disparity" => tensor(disparity, shape)?,
+            "sigma" => tensor(sigma, shape)?,
         ];
         let out = cb.run(inputs).map_err(|e| {
             Error::ort(
@@ -334,12 +419,11 @@ impl Engine {
                 ),
             ));
         }
-        let score = Plane {
+        Ok(Some(Plane {
             width: w,
             height: h,
             data: arr.iter().copied().collect(),
-        };
-        Ok((disparity, score))
+        }))
     }
 }
 

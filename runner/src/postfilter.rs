@@ -111,12 +111,31 @@ pub fn weighted_median_in(
     p: WeightedMedian,
     guide_std: f32,
     threads: usize,
-    (rx0, rx1, ry0, ry1): (usize, usize, usize, usize),
+    region: (usize, usize, usize, usize),
     votes: Option<&[f32]>,
 ) -> Plane {
+    weighted_median_fused(&[(disp, votes)], guide, p, guide_std, threads, region)
+}
+
+/// [`weighted_median_in`] over several candidate maps of the same pixels at once: each pixel's
+/// window takes the votes of every candidate (each with its own vote factors), so the median picks
+/// among all their answers. The first candidate decides which pixels are valid and is the
+/// fallback where no vote is left.
+pub fn weighted_median_fused(
+    cands: &[(&Plane, Option<&[f32]>)],
+    guide: &Plane,
+    p: WeightedMedian,
+    guide_std: f32,
+    threads: usize,
+    (rx0, rx1, ry0, ry1): (usize, usize, usize, usize),
+) -> Plane {
+    let disp = cands.first().expect("at least one candidate").0;
     assert_eq!((disp.width, disp.height), (guide.width, guide.height));
-    if let Some(s) = votes {
-        assert_eq!(s.len(), disp.data.len());
+    for (d, v) in cands {
+        assert_eq!((d.width, d.height), (disp.width, disp.height));
+        if let Some(s) = v {
+            assert_eq!(s.len(), disp.data.len());
+        }
     }
     assert!(rx0 <= rx1 && rx1 <= disp.width && ry0 <= ry1 && ry1 <= disp.height);
     if p.radius == 0 || rx0 == rx1 || ry0 == ry1 {
@@ -150,7 +169,8 @@ pub fn weighted_median_in(
         for (t, chunk) in rows.chunks_mut(rows_per * w).enumerate() {
             let (weight, ok) = (&weight, &ok);
             scope.spawn(move || {
-                let mut buf: Vec<(f32, f32)> = Vec::with_capacity((2 * p.radius + 1).pow(2));
+                let cap = (2 * p.radius + 1).pow(2) * cands.len();
+                let mut buf: Vec<(f32, f32)> = Vec::with_capacity(cap);
                 for (k, o) in chunk.iter_mut().enumerate() {
                     let xu = k % w;
                     if xu < rx0 || xu >= rx1 {
@@ -171,25 +191,27 @@ pub fn weighted_median_in(
                     );
                     for yy in (y - r).max(0)..=(y + r).min(h as isize - 1) {
                         let row = yy as usize * w;
-                        let drow = &disp.data[row + xa..=row + xb];
                         let grow = &guide.data[row + xa..=row + xb];
-                        match votes {
-                            None => {
-                                for (&v, &g) in drow.iter().zip(grow) {
-                                    let wt = weight(g - g0);
-                                    if wt > 0.0 && ok(v) {
-                                        buf.push((v, wt));
-                                        total += wt;
+                        for (cand, votes) in cands {
+                            let drow = &cand.data[row + xa..=row + xb];
+                            match votes {
+                                None => {
+                                    for (&v, &g) in drow.iter().zip(grow) {
+                                        let wt = weight(g - g0);
+                                        if wt > 0.0 && ok(v) {
+                                            buf.push((v, wt));
+                                            total += wt;
+                                        }
                                     }
                                 }
-                            }
-                            Some(sup) => {
-                                let srow = &sup[row + xa..=row + xb];
-                                for ((&v, &g), &m) in drow.iter().zip(grow).zip(srow) {
-                                    let wt = weight(g - g0) * m;
-                                    if wt > 0.0 && ok(v) {
-                                        buf.push((v, wt));
-                                        total += wt;
+                                Some(sup) => {
+                                    let srow = &sup[row + xa..=row + xb];
+                                    for ((&v, &g), &m) in drow.iter().zip(grow).zip(srow) {
+                                        let wt = weight(g - g0) * m;
+                                        if wt > 0.0 && ok(v) {
+                                            buf.push((v, wt));
+                                            total += wt;
+                                        }
                                     }
                                 }
                             }
@@ -273,10 +295,41 @@ pub fn filter_pair(
         return Ok(disp);
     }
     let guide_std = stats.map_or_else(|| plane_std(left), |(a, _)| a.std);
+    let votes = votes_for(engine, left, right, &disp, score, stats, p, 1)?;
+    let region = region.unwrap_or((0, disp.width, 0, disp.height));
+    Ok(weighted_median_in(
+        &disp,
+        left,
+        p,
+        guide_std,
+        threads,
+        region,
+        votes.as_deref(),
+    ))
+}
+
+/// The vote factors `p` asks for on `disp` (the core's answer at input `scale`): with
+/// `p.lr_support` its left-right check against the mirrored, swapped pair run at the same scale,
+/// times 1 - `score` with `p.score_votes` and a score; None when neither applies.
+#[allow(clippy::too_many_arguments)]
+pub fn votes_for(
+    engine: &mut crate::model::Engine,
+    left: &Plane,
+    right: &Plane,
+    disp: &Plane,
+    score: Option<&Plane>,
+    stats: Option<(crate::model::ViewStats, crate::model::ViewStats)>,
+    p: WeightedMedian,
+    scale: usize,
+) -> crate::Result<Option<Vec<f32>>> {
     let mut votes: Option<Vec<f32>> = None;
     if p.lr_support {
-        let (dr, _) =
-            engine.run_with_stats(&flip_x(right), &flip_x(left), stats.map(|(a, b)| (b, a)))?;
+        let (dr, _) = engine.run_scaled(
+            &flip_x(right),
+            &flip_x(left),
+            stats.map(|(a, b)| (b, a)),
+            scale,
+        )?;
         // flipped back it is the right view's disparity with the left view's sign
         let mask = crate::scene::lr_check(&disp.data, &flip_x(&dr).data, disp.width);
         votes = Some(mask.into_iter().map(f32::from).collect());
@@ -288,16 +341,7 @@ pub fn filter_pair(
             Some(v) => v.iter().zip(&sv).map(|(a, b)| a * b).collect(),
         });
     }
-    let region = region.unwrap_or((0, disp.width, 0, disp.height));
-    Ok(weighted_median_in(
-        &disp,
-        left,
-        p,
-        guide_std,
-        threads,
-        region,
-        votes.as_deref(),
-    ))
+    Ok(votes)
 }
 
 /// A plane mirrored left to right.
@@ -508,6 +552,52 @@ mod tests {
         // its centre sees no trusted pixel: a window of doubtful votes keeps its value
         assert_eq!(voted.data[at], 7.0);
         assert_eq!(plain.data[2 * w + 3], 7.0);
+    }
+
+    #[test]
+    fn fused_median_takes_every_candidates_votes() {
+        let (w, h) = (9, 5);
+        let guide = Plane::new(w, h, vec![0.5; w * h]);
+        let p = WeightedMedian {
+            radius: 1,
+            ..WeightedMedian::DEFAULT
+        };
+        let all = (0, w, 0, h);
+        let base = columns(w, h, |x| if x < 4 { 1.0 } else { 3.0 });
+        let fine = columns(w, h, |x| if x < 5 { 1.0 } else { 3.0 });
+        // one candidate is the plain filter
+        let one = weighted_median_fused(&[(&base, None)], &guide, p, 0.1, 1, all);
+        assert_eq!(one, weighted_median_in(&base, &guide, p, 0.1, 1, all, None));
+        // a candidate without votes changes nothing, whatever its values
+        let mute = vec![0.0; w * h];
+        let f = weighted_median_fused(
+            &[(&base, None), (&fine, Some(&mute))],
+            &guide,
+            p,
+            0.1,
+            1,
+            all,
+        );
+        assert_eq!(f, one);
+        // at column 4 the base says 3 and the fine candidate 1; in the 3x3 window the fine
+        // candidate's 6 votes for 1 weigh 0.9 each, against 3 x 0.9 + 6 x 0.1 for 3
+        let trust_fine = vec![0.9; w * h];
+        let doubt_base = vec![0.1; w * h];
+        let f = weighted_median_fused(
+            &[(&base, Some(&doubt_base)), (&fine, Some(&trust_fine))],
+            &guide,
+            p,
+            0.1,
+            1,
+            all,
+        );
+        assert_eq!(one.data[2 * w + 4], 3.0);
+        assert_eq!(f.data[2 * w + 4], 1.0);
+        // the base decides validity: an invalid base pixel stays invalid
+        let mut holed = base.clone();
+        holed.data[2 * w + 4] = INVALID_DISP;
+        let f = weighted_median_fused(&[(&holed, None), (&fine, None)], &guide, p, 0.1, 1, all);
+        assert_eq!(f.data[2 * w + 4], INVALID_DISP);
     }
 
     #[test]

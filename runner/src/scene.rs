@@ -87,6 +87,8 @@ pub struct Job {
     /// with its context margin, so tiles agree with a whole-image run when the margin is at
     /// least the radius.
     pub post: crate::postfilter::WeightedMedian,
+    /// Input scales the core runs at, fused per tile (see [`crate::fusion`]).
+    pub scales: crate::fusion::ScaleChoice,
     /// Show a progress bar on stderr (only drawn when stderr is a terminal).
     pub progress: bool,
 }
@@ -139,6 +141,10 @@ pub struct InferReport {
     pub margin: usize,
     /// The post-filter applied to the disparity (None: none).
     pub post_filter: Option<crate::postfilter::WeightedMedian>,
+    /// Input scales the core ran at (the base first).
+    pub scales: Vec<usize>,
+    /// Tile runs on which a scale beyond the base was used.
+    pub fused_tiles: usize,
     /// Graph runs (twice the tile count with a right disparity or LR mask).
     pub tiles: usize,
     /// Whole-scene (left, right) statistics fed to the graph, if any.
@@ -191,8 +197,9 @@ impl InferReport {
             self.margin
         );
         s += &format!(
-            "{}\n",
-            crate::postfilter::WeightedMedian::describe(self.post_filter)
+            "{}, {}\n",
+            crate::postfilter::WeightedMedian::describe(self.post_filter),
+            crate::fusion::describe(&self.scales, self.fused_tiles, self.tiles, "tile runs")
         );
         if let Some((l, r)) = self.scene_stats {
             s += &format!(
@@ -393,7 +400,9 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     let mut engine = Engine::load(&env, &job.model, threads)?;
     let load_ms = ms(t);
     let mr = engine.manifest().disparity_range;
-    let model_range = (mr.min, mr.max);
+    let scales = job.scales.resolve(engine.has_cbem());
+    // the base run decides the range; other scales are only used where it fits theirs
+    let model_range = engine.range_at(scales[0]);
     let (range, shift) = resolve_range(model_range, job.range)?;
     let min = engine.manifest().min_size;
     if w < min || h < min {
@@ -410,7 +419,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     }
     // Widen by the model's full native range: the graph builds its cost volume over all of it,
     // whatever part of it the user asked for.
-    let plan = Plan::new(w, h, job.tile, job.margin, model_range.0, model_range.1);
+    let plan = Plan::new(w, h, job.tile, job.margin, mr.min, mr.max);
     let two_way = job.right_out.is_some() || job.lr_mask.is_some();
     let runs = plan.tiles() * if two_way { 2 } else { 1 };
 
@@ -488,20 +497,20 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     let mut post = job.post;
     // score votes need a CBEM score; the report says what was applied
     post.score_votes &= score_is_cbem;
+    let mut fused_tiles = 0usize;
     let mut model = |l: &Plane, r: &Plane, st: Option<(ViewStats, ViewStats)>, interior| {
-        let (d, s) = engine.run_with_stats(l, r, st)?;
-        let d = crate::postfilter::filter_pair(
+        let pred = crate::fusion::predict(
             &mut engine,
             l,
             r,
-            d,
-            Some(&s),
             st,
+            &scales,
             post,
             threads,
             Some(interior),
         )?;
-        Ok((d, s))
+        fused_tiles += usize::from(!pred.fused.is_empty());
+        Ok((pred.disp, pred.score))
     };
     // Full-width disparity of the current band, left and right reference, for the LR check.
     let (mut band_l, mut band_r): (Vec<f32>, Vec<f32>) = (Vec::new(), Vec::new());
@@ -662,6 +671,8 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
         tile: plan.tile,
         margin: plan.margin,
         post_filter: post.active(),
+        scales,
+        fused_tiles,
         tiles: runs,
         scene_stats,
         invalid_pixels: invalid,

@@ -443,6 +443,46 @@ fn lr_fill_runs_the_mirrored_pass_and_keeps_a_consistent_map() {
 }
 
 #[test]
+fn scales_run_the_core_on_upsampled_views_and_fall_back_outside_their_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    // The fixture answers 2.5 px of whatever grid it sees: on views upsampled by 2 that is
+    // 1.25 px of the input.
+    let out = dir.path().join("d2.tif");
+    let res = infer(&l, &r, &out, &["--scales", "2", "--json"]);
+    assert!(
+        res.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let doc: serde_json::Value = serde_json::from_slice(&res.stdout).unwrap();
+    assert_eq!(doc["scales"], serde_json::json!([2]));
+    // the base run's range is the model's / 2
+    assert_eq!(doc["range"], serde_json::json!([-4.0, 4.0]));
+    let disp = read_disparity(&out).unwrap();
+    assert!(disp.data.iter().all(|&v| v == FIXTURE_DISP / 2.0));
+    // Scale 2 of the fixture's [-8, 8) is [-4, 4), nothing once shrunk by the guard: the
+    // candidate never runs and the base answer stays, and the report says so.
+    let out = dir.path().join("d12.tif");
+    let res = infer(&l, &r, &out, &["--scales", "1,2", "--json"]);
+    let doc: serde_json::Value = serde_json::from_slice(&res.stdout).unwrap();
+    assert_eq!(doc["scales"], serde_json::json!([1, 2]));
+    assert_eq!(doc["fused_tiles"], serde_json::json!(0));
+    let disp = read_disparity(&out).unwrap();
+    assert!(disp.data.iter().all(|&v| v == FIXTURE_DISP));
+    // auto is 1 for a model without CBEM
+    let res = infer(&l, &r, &dir.path().join("da.tif"), &["--json"]);
+    let doc: serde_json::Value = serde_json::from_slice(&res.stdout).unwrap();
+    assert_eq!(doc["scales"], serde_json::json!([1]));
+    for bad in ["0", "1,1", "x"] {
+        let out = dir.path().join("bad.tif");
+        let res = infer(&l, &r, &out, &["--scales", bad]);
+        assert_one_line_error(&res, "--scales");
+        assert_no_output(dir.path(), &out);
+    }
+}
+
+#[test]
 fn bad_post_filter_parameters_are_one_line_and_write_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let (l, r) = write_pair(dir.path(), W, H);

@@ -44,12 +44,15 @@ fn shipped_tiny_model_loads_verifies_and_beats_zero() {
 }
 
 /// EPE of `models/default` on the two bundled `samples/city-c` pairs, as its model card states:
-/// the graph's output (`cbem-run eval --data samples/city-c --format us3d --wmf-radius 0`), with
-/// the runner's default post-filter, whose votes CBEM's score weights (`cbem-run eval --data
-/// samples/city-c --format us3d`), and with plain votes (`... --no-score-votes`), 2 threads.
+/// the graph's output (`cbem-run eval --data samples/city-c --format us3d --scales 1
+/// --wmf-radius 0`); the post-filter with votes weighted by CBEM's score (`... --scales 1`) and
+/// with plain votes (`... --scales 1 --no-score-votes`); and the runner's default, scales 1 and 2
+/// fused by the score-weighted post-filter (`cbem-run eval --data samples/city-c --format
+/// us3d`), 2 threads.
 const DEFAULT_CARD_EPE: f64 = 1.1488;
 const DEFAULT_CARD_EPE_FILTERED: f64 = 1.0088;
 const DEFAULT_CARD_EPE_FILTERED_PLAIN: f64 = 1.0452;
+const DEFAULT_CARD_EPE_FUSED: f64 = 0.9351;
 /// onnxruntime's kernels differ by CPU (AVX2 vs AVX-512 FMA) and thread count at the 1e-5 px
 /// level; the card rounds to 1e-3. 0.01 px absorbs both and still catches any change of weights,
 /// input normalisation or graph (those move the EPE by 0.05 px or more).
@@ -79,6 +82,13 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
     let mut st = DispStats::default();
     let mut st_f = DispStats::default();
     let mut st_p = DispStats::default();
+    let mut st_m = DispStats::default();
+    let scales = cbem_runner::fusion::ScaleChoice::Auto.resolve(engine.has_cbem());
+    assert_eq!(
+        scales,
+        vec![1, 2],
+        "the runner's default for a model with CBEM"
+    );
     let pairs = cbem::data::dataset::list_pairs(
         &root.join("samples/city-c"),
         cbem::data::dataset::Format::Us3d,
@@ -113,12 +123,38 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         )
         .unwrap();
         st_f.accumulate(&f.data, &gt.data, dmin, dmax);
+        // the runner's default: both scales, fused by the score-weighted filter
+        let m = cbem_runner::fusion::predict(
+            &mut engine,
+            &s.left,
+            &s.right,
+            None,
+            &scales,
+            post,
+            2,
+            None,
+        )
+        .unwrap();
+        assert_eq!(
+            m.fused,
+            vec![2],
+            "the samples' disparities fit scale 2's range"
+        );
+        assert!(m.score.data.iter().all(|v| (0.0..=1.0).contains(v)));
+        st_m.accumulate(&m.disp.data, &gt.data, dmin, dmax);
     }
     eprintln!(
-        "shipped default on samples/city-c: EPE {:.4}, post-filtered {:.4} (plain votes {:.4})",
+        "shipped default on samples/city-c: EPE {:.4}, post-filtered {:.4} (plain votes {:.4}), \
+         scales 1 and 2 fused {:.4}",
         st.epe(),
         st_f.epe(),
-        st_p.epe()
+        st_p.epe(),
+        st_m.epe()
+    );
+    assert!(
+        (st_m.epe() - DEFAULT_CARD_EPE_FUSED).abs() <= DEFAULT_MARGIN,
+        "EPE with scales 1 and 2 fused {:.4} vs the model card's {DEFAULT_CARD_EPE_FUSED}",
+        st_m.epe()
     );
     assert!(
         (st_p.epe() - DEFAULT_CARD_EPE_FILTERED_PLAIN).abs() <= DEFAULT_MARGIN,

@@ -1,0 +1,270 @@
+//! Multi-scale inference: the core run on the views as given and upsampled, fused by the
+//! post-filter's weighted median with votes weighted by CBEM's score.
+//!
+//! The core's finest stage works at 1/2 resolution, so its depth edges are blurred over a few
+//! pixels and half of its error sits within 3 px of a depth jump. Run on views upsampled by 2, the
+//! same stage works at the input's full resolution, but the disparities it can answer shrink to
+//! half the range and it sees textures at another scale, which helps some scenes and hurts
+//! others. Fusing both answers per pixel, each vote weighted by 1 - its CBEM score, keeps the
+//! better one where CBEM can tell them apart; a candidate is only asked where the base run's
+//! disparities lie well inside its range (per tile, by the 1st and 99th percentiles, and per
+//! pixel), so scenes with large disparities fall back to the base run. Measured in the default
+//! model's card.
+
+use crate::error::{Error, Result};
+use crate::model::{Engine, ViewStats};
+use crate::postfilter::WeightedMedian;
+use cbem::data::raster::{Plane, INVALID_DISP};
+
+/// Pixels a candidate's range is shrunk by on each side before the base disparity must lie
+/// inside it: the base run is itself off by a pixel or two near depth jumps, and the candidate's
+/// soft-argmin is biased towards the centre within a few pixels of its range's ends.
+pub const GUARD_PX: f32 = 4.0;
+
+/// Which input scales the core runs at (`--scales`): the first is the base run, which decides
+/// validity and the range; the others are candidates fused into it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ScaleChoice {
+    /// 1 and 2 for a model with a CBEM graph (whose score weighs the scales' votes), else 1.
+    Auto,
+    /// These factors, the base first.
+    List(Vec<usize>),
+}
+
+impl std::str::FromStr for ScaleChoice {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        if s.trim() == "auto" {
+            return Ok(ScaleChoice::Auto);
+        }
+        let list = s
+            .split(',')
+            .map(|t| match t.trim().parse::<usize>() {
+                Ok(f) if (1..=4).contains(&f) => Ok(f),
+                _ => Err(format!(
+                    "scale {t:?} is not an integer from 1 to 4 (give e.g. 1 or 1,2 or auto)"
+                )),
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        for (i, f) in list.iter().enumerate() {
+            if list[..i].contains(f) {
+                return Err(format!("scale {f} is listed twice"));
+            }
+        }
+        Ok(ScaleChoice::List(list))
+    }
+}
+
+impl ScaleChoice {
+    /// The factors for a model with or without a CBEM graph.
+    pub fn resolve(&self, has_cbem: bool) -> Vec<usize> {
+        match self {
+            ScaleChoice::Auto if has_cbem => vec![1, 2],
+            ScaleChoice::Auto => vec![1],
+            ScaleChoice::List(l) => l.clone(),
+        }
+    }
+}
+
+/// One line for text reports: the scales, and on how many of `runs` tiles or pairs the scales
+/// beyond the base were used.
+pub fn describe(scales: &[usize], fused: usize, runs: usize, what: &str) -> String {
+    let list = scales
+        .iter()
+        .map(|s| s.to_string())
+        .collect::<Vec<_>>()
+        .join(",");
+    if scales.len() < 2 {
+        format!("input scale {list}")
+    } else {
+        format!("input scales {list}, fused on {fused} of {runs} {what}")
+    }
+}
+
+/// One tile's (or pair's) answer.
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    /// Disparity, post-filtered and fused.
+    pub disp: Plane,
+    /// Error score. One scale: that of the unfiltered disparity. Fused: CBEM's score of the
+    /// fused disparity itself, with the base run's sigma (the base sigma without CBEM).
+    pub score: Plane,
+    /// The candidate scales (beyond the base) that this tile used.
+    pub fused: Vec<usize>,
+}
+
+fn valid(v: f32) -> bool {
+    v.is_finite() && v != INVALID_DISP
+}
+
+/// Whether the 1st and 99th percentiles of the valid values lie in [lo, hi).
+fn spread_inside(d: &[f32], lo: f32, hi: f32) -> bool {
+    let mut v: Vec<f32> = d.iter().copied().filter(|&x| valid(x)).collect();
+    if v.is_empty() || lo >= hi {
+        return false;
+    }
+    let k = |q: f64| ((v.len() - 1) as f64 * q).round() as usize;
+    let (k1, k99) = (k(0.01), k(0.99));
+    let a = *v.select_nth_unstable_by(k1, f32::total_cmp).1;
+    let b = *v.select_nth_unstable_by(k99, f32::total_cmp).1;
+    a >= lo && b < hi
+}
+
+/// Runs `engine` on the pair at each of `scales` and post-filters as `p` says over `region` (None:
+/// everywhere). One scale is a plain run plus [`crate::postfilter::filter_pair`]. With more, each
+/// candidate whose range (shrunk by [`GUARD_PX`]) holds the base run's 1st-99th percentile
+/// disparities runs too and votes where the base disparity lies in that shrunk range; the
+/// weighted median then takes every eligible candidate's votes at once, each weighted by
+/// 1 - its score when `p.score_votes` (and by its own left-right check with `p.lr_support`).
+/// Without the filter (radius 0) each pixel takes the eligible candidate with the lowest score.
+#[allow(clippy::too_many_arguments)]
+pub fn predict(
+    engine: &mut Engine,
+    left: &Plane,
+    right: &Plane,
+    stats: Option<(ViewStats, ViewStats)>,
+    scales: &[usize],
+    p: WeightedMedian,
+    threads: usize,
+    region: Option<(usize, usize, usize, usize)>,
+) -> Result<Prediction> {
+    let (&base, extra) = scales
+        .split_first()
+        .ok_or_else(|| Error::Usage("no scale to run the model at".into()))?;
+    let (d0, sigma0) = engine.core_scaled(left, right, stats, base)?;
+    let s0 = match engine.cbem_score(left, right, &d0, &sigma0)? {
+        Some(q) => q,
+        None => sigma0.clone(),
+    };
+    let mut cands: Vec<(usize, Plane, Plane, Vec<f32>)> = Vec::new();
+    for &s in extra {
+        let (lo, hi) = engine.range_at(s);
+        let (lo, hi) = (lo + GUARD_PX, hi - GUARD_PX);
+        if !spread_inside(&d0.data, lo, hi) {
+            continue;
+        }
+        let (d, sc) = engine.run_scaled(left, right, stats, s)?;
+        let guard = d0
+            .data
+            .iter()
+            .zip(&d.data)
+            .map(|(&a, &b)| {
+                let inside = |x: f32| valid(x) && x >= lo && x < hi;
+                f32::from(u8::from(inside(a) && inside(b)))
+            })
+            .collect();
+        cands.push((s, d, sc, guard));
+    }
+    if cands.is_empty() {
+        let disp = crate::postfilter::filter_pair(
+            engine,
+            left,
+            right,
+            d0,
+            Some(&s0),
+            stats,
+            p,
+            threads,
+            region,
+        )?;
+        return Ok(Prediction {
+            disp,
+            score: s0,
+            fused: Vec::new(),
+        });
+    }
+    let fused: Vec<usize> = cands.iter().map(|c| c.0).collect();
+    let region = region.unwrap_or((0, d0.width, 0, d0.height));
+    if p.radius == 0 {
+        let mut disp = d0.clone();
+        let mut best = s0.data.clone();
+        for (_, d, sc, guard) in &cands {
+            for (i, ((&v, &q), &g)) in d.data.iter().zip(&sc.data).zip(guard).enumerate() {
+                let inside = i % d0.width >= region.0
+                    && i % d0.width < region.1
+                    && i / d0.width >= region.2
+                    && i / d0.width < region.3;
+                if inside && g > 0.0 && valid(disp.data[i]) && q < best[i] {
+                    best[i] = q;
+                    disp.data[i] = v;
+                }
+            }
+        }
+        let score = rescore(engine, left, right, &disp, sigma0)?;
+        return Ok(Prediction { disp, score, fused });
+    }
+    let mut all = vec![(base, d0, s0, None::<Vec<f32>>)];
+    all.extend(cands.into_iter().map(|(s, d, sc, g)| (s, d, sc, Some(g))));
+    let mut votes = Vec::with_capacity(all.len());
+    for (s, d, sc, guard) in &all {
+        let mut v = crate::postfilter::votes_for(engine, left, right, d, Some(sc), stats, p, *s)?;
+        if let Some(g) = guard {
+            v = Some(match v {
+                None => g.clone(),
+                Some(v) => v.iter().zip(g).map(|(a, b)| a * b).collect(),
+            });
+        }
+        votes.push(v);
+    }
+    let guide_std = stats.map_or_else(|| crate::postfilter::plane_std(left), |(a, _)| a.std);
+    let list: Vec<(&Plane, Option<&[f32]>)> = all
+        .iter()
+        .zip(&votes)
+        .map(|((_, d, _, _), v)| (d, v.as_deref()))
+        .collect();
+    let disp = crate::postfilter::weighted_median_fused(&list, left, p, guide_std, threads, region);
+    drop(list);
+    drop(all);
+    let score = rescore(engine, left, right, &disp, sigma0)?;
+    Ok(Prediction { disp, score, fused })
+}
+
+/// CBEM's score of the fused disparity with the base run's sigma (the core's sigma where the
+/// model has no CBEM graph). Scoring the answer actually written ranks its errors far better
+/// than taking the candidates' scores: on held-out city-b pairs an AUROC of 0.868 against 0.751
+/// for the lower of the two (see the model card).
+fn rescore(
+    engine: &mut Engine,
+    left: &Plane,
+    right: &Plane,
+    disp: &Plane,
+    sigma: Plane,
+) -> Result<Plane> {
+    Ok(engine
+        .cbem_score(left, right, disp, &sigma)?
+        .unwrap_or(sigma))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scale_lists_parse_and_resolve() {
+        assert_eq!("auto".parse::<ScaleChoice>(), Ok(ScaleChoice::Auto));
+        assert_eq!(
+            "1, 2".parse::<ScaleChoice>(),
+            Ok(ScaleChoice::List(vec![1, 2]))
+        );
+        assert_eq!(ScaleChoice::Auto.resolve(true), vec![1, 2]);
+        assert_eq!(ScaleChoice::Auto.resolve(false), vec![1]);
+        assert_eq!(ScaleChoice::List(vec![2]).resolve(true), vec![2]);
+        for bad in ["0", "5", "1,x", "", "1,1", "1.5"] {
+            assert!(bad.parse::<ScaleChoice>().is_err(), "{bad:?} parsed");
+        }
+    }
+
+    #[test]
+    fn spread_check_uses_robust_percentiles_and_skips_invalid_values() {
+        let mut d: Vec<f32> = (0..1000).map(|i| -10.0 + 20.0 * i as f32 / 999.0).collect();
+        assert!(spread_inside(&d, -10.0, 10.5));
+        assert!(!spread_inside(&d, -9.0, 10.5));
+        // a handful of outliers (under 1 %) do not count, nor invalid pixels
+        d[..5].iter_mut().for_each(|v| *v = -60.0);
+        d[5..50].iter_mut().for_each(|v| *v = INVALID_DISP);
+        d[50] = f32::NAN;
+        assert!(spread_inside(&d, -10.0, 10.5));
+        assert!(!spread_inside(&[INVALID_DISP; 4], -10.0, 10.0));
+    }
+}
