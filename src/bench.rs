@@ -7,14 +7,7 @@ use crate::train::{build_model, named_vars, seeded_init, Adam};
 use candle_core::{Device, Tensor};
 use std::time::Instant;
 
-/// Median of a list of seconds.
-pub fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v[v.len() / 2]
-}
+pub use crate::metrics::median;
 
 /// Peak resident memory of this process so far, in MiB (VmHWM), if the OS reports it.
 pub fn peak_rss_mib() -> Option<f64> {

@@ -6,6 +6,16 @@ use serde::Serialize;
 /// The ground-truth invalid marker (US3D).
 const INVALID: f32 = -999.0;
 
+/// Median of a list (of timings, typically); NaN for an empty one. Candle-free, so the runner's
+/// benchmarks share it with training's.
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v[v.len() / 2]
+}
+
 /// True where a ground-truth value counts: finite, not -999, and inside [dmin, dmax).
 #[inline]
 pub fn gt_valid(gt: f32, dmin: f32, dmax: f32) -> bool {

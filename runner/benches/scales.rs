@@ -8,17 +8,12 @@
 //! memory per setting is in `cbem-run --json infer` (`peak_rss_mib`), one process each.
 
 use cbem::data::synth::{domain, generate_pair};
-use cbem::metrics::DispStats;
+use cbem::metrics::{median, DispStats};
 use cbem_runner::fusion::{predict, ScaleChoice};
 use cbem_runner::model::Engine;
 use cbem_runner::postfilter::WeightedMedian;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
 
 fn main() -> anyhow::Result<()> {
     let dir = std::env::args()

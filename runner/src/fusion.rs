@@ -13,8 +13,8 @@
 
 use crate::error::{Error, Result};
 use crate::model::{Engine, ViewStats};
-use crate::postfilter::WeightedMedian;
-use cbem::data::raster::{Plane, INVALID_DISP};
+use crate::postfilter::{usable, WeightedMedian};
+use cbem::data::raster::Plane;
 
 /// Pixels a candidate's range is shrunk by on each side before the base disparity must lie
 /// inside it: the base run is itself off by a pixel or two near depth jumps, and the candidate's
@@ -94,13 +94,9 @@ pub struct Prediction {
     pub fused: Vec<usize>,
 }
 
-fn valid(v: f32) -> bool {
-    v.is_finite() && v != INVALID_DISP
-}
-
 /// Whether the 1st and 99th percentiles of the valid values lie in [lo, hi).
 fn spread_inside(d: &[f32], lo: f32, hi: f32) -> bool {
-    let mut v: Vec<f32> = d.iter().copied().filter(|&x| valid(x)).collect();
+    let mut v: Vec<f32> = d.iter().copied().filter(|&x| usable(x)).collect();
     if v.is_empty() || lo >= hi {
         return false;
     }
@@ -150,7 +146,7 @@ pub fn predict(
             .iter()
             .zip(&d.data)
             .map(|(&a, &b)| {
-                let inside = |x: f32| valid(x) && x >= lo && x < hi;
+                let inside = |x: f32| usable(x) && x >= lo && x < hi;
                 f32::from(u8::from(inside(a) && inside(b)))
             })
             .collect();
@@ -185,7 +181,7 @@ pub fn predict(
                     && i % d0.width < region.1
                     && i / d0.width >= region.2
                     && i / d0.width < region.3;
-                if inside && g > 0.0 && valid(disp.data[i]) && q < best[i] {
+                if inside && g > 0.0 && usable(disp.data[i]) && q < best[i] {
                     best[i] = q;
                     disp.data[i] = v;
                 }
@@ -239,6 +235,7 @@ fn rescore(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use cbem::data::raster::INVALID_DISP;
 
     #[test]
     fn scale_lists_parse_and_resolve() {

@@ -82,6 +82,11 @@ pub fn score_votes(score: &[f32]) -> Vec<f32> {
 
 const LUT: usize = 1024;
 
+/// Whether a disparity value is usable: finite and not the invalid marker.
+pub(crate) fn usable(v: f32) -> bool {
+    v.is_finite() && v != INVALID_DISP
+}
+
 /// Filters `disp` (invalid values: non-finite or the -999 marker, which are neither used nor
 /// changed) with weights from `guide` (same size), on `threads` threads. `guide_std` is the
 /// guide's standard deviation over the scene (its intensity scale).
@@ -158,7 +163,7 @@ pub fn weighted_median_fused(
             .copied()
             .unwrap_or(0.0)
     };
-    let ok = |v: f32| v.is_finite() && v != INVALID_DISP;
+    let ok = usable;
     let r = p.radius as isize;
     let mut out = disp.data.clone();
     let rh = ry1 - ry0;

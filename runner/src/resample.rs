@@ -72,7 +72,7 @@ pub fn upsample_cubic(p: &Plane, factor: usize) -> Plane {
 /// `gain` (1 / factor turns disparities in upsampled pixels back into input pixels). Its size
 /// must be a multiple of `factor`.
 pub fn downsample_mean(p: &Plane, factor: usize, gain: f32) -> Plane {
-    assert!(factor >= 1 && p.width % factor == 0 && p.height % factor == 0);
+    assert!(factor >= 1 && p.width.is_multiple_of(factor) && p.height.is_multiple_of(factor));
     let (ow, oh) = (p.width / factor, p.height / factor);
     let mut out = vec![0f32; ow * oh];
     for y in 0..p.height {

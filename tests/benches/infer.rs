@@ -4,16 +4,12 @@
 
 use candle_core::Device;
 use cbem::config::ModelConfig;
+use cbem::metrics::median;
 use cbem::train::{build_model, plane_tensor};
 use cbem_runner::model::Engine;
 use cbem_tests::textured_pair;
 use std::path::PathBuf;
 use std::time::Instant;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
 
 fn main() -> anyhow::Result<()> {
     let dir = std::env::args()

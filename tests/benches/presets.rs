@@ -10,16 +10,12 @@
 
 use candle_core::Device;
 use cbem::bench::train_step;
+use cbem::metrics::median;
 use cbem::train::{load_run, plane_tensor};
 use cbem_runner::model::Engine;
 use cbem_tests::{textured_pair, write_untrained_run};
 use std::process::Command;
 use std::time::Instant;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
 
 fn peak_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")

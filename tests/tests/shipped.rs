@@ -151,25 +151,23 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         st_p.epe(),
         st_m.epe()
     );
-    assert!(
-        (st_m.epe() - DEFAULT_CARD_EPE_FUSED).abs() <= DEFAULT_MARGIN,
-        "EPE with scales 1 and 2 fused {:.4} vs the model card's {DEFAULT_CARD_EPE_FUSED}",
-        st_m.epe()
-    );
-    assert!(
-        (st_p.epe() - DEFAULT_CARD_EPE_FILTERED_PLAIN).abs() <= DEFAULT_MARGIN,
-        "post-filtered EPE with plain votes {:.4} vs the model card's \
-         {DEFAULT_CARD_EPE_FILTERED_PLAIN}",
-        st_p.epe()
-    );
-    assert!(
-        (st_f.epe() - DEFAULT_CARD_EPE_FILTERED).abs() <= DEFAULT_MARGIN,
-        "post-filtered EPE {:.4} vs the model card's {DEFAULT_CARD_EPE_FILTERED}",
-        st_f.epe()
-    );
-    assert!(
-        (st.epe() - DEFAULT_CARD_EPE).abs() <= DEFAULT_MARGIN,
-        "EPE {:.4} vs the model card's {DEFAULT_CARD_EPE}",
-        st.epe()
-    );
+    for (what, got, card) in [
+        (
+            "EPE with scales 1 and 2 fused",
+            st_m.epe(),
+            DEFAULT_CARD_EPE_FUSED,
+        ),
+        (
+            "post-filtered EPE with plain votes",
+            st_p.epe(),
+            DEFAULT_CARD_EPE_FILTERED_PLAIN,
+        ),
+        ("post-filtered EPE", st_f.epe(), DEFAULT_CARD_EPE_FILTERED),
+        ("EPE", st.epe(), DEFAULT_CARD_EPE),
+    ] {
+        assert!(
+            (got - card).abs() <= DEFAULT_MARGIN,
+            "{what} {got:.4} vs the model card's {card}"
+        );
+    }
 }
