@@ -7,8 +7,8 @@
 //! images (one tile), so the time is the model's and the filter's, without tiling overhead; peak
 //! memory per setting is in `cbem-run --json infer` (`peak_rss_mib`), one process each.
 
-use cbem::data::synth::{domain, generate_pair};
-use cbem::metrics::{median, DispStats};
+use cbem_core::data::synth::{domain, generate_pair};
+use cbem_core::metrics::{median, DispStats};
 use cbem_runner::fusion::{predict, ScaleChoice};
 use cbem_runner::model::Engine;
 use cbem_runner::postfilter::WeightedMedian;

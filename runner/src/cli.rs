@@ -4,9 +4,9 @@ use crate::error::{Error, Result};
 use crate::model::Engine;
 use crate::scene::{InferReport, Job};
 use crate::{dev, model, ortlib, preview, scene};
-use cbem::data::dataset::{list_pairs, load_sample, Format};
-use cbem::data::raster::{write_disparity_tiff, Plane};
-use cbem::metrics::{auroc, sparsification, DispStats, EvalReport};
+use cbem_core::data::dataset::{list_pairs, load_sample, Format};
+use cbem_core::data::raster::{write_disparity_tiff, Plane};
+use cbem_core::metrics::{auroc, sparsification, DispStats, EvalReport};
 use clap::{Args, Parser, Subcommand};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -14,7 +14,7 @@ use std::time::Instant;
 
 /// Disparity value written where the model gave no usable (finite) value: the project-wide invalid
 /// marker (US3D convention).
-pub const INVALID: f32 = cbem::data::raster::INVALID_DISP;
+pub const INVALID: f32 = cbem_core::data::raster::INVALID_DISP;
 
 /// Command-line arguments of `cbem-run`.
 #[derive(Debug, Parser)]
@@ -405,7 +405,7 @@ pub fn eval(
     let format: Format = a
         .format
         .parse()
-        .map_err(|e: cbem::Error| Error::Usage(format!("--format {}: {e}", a.format)))?;
+        .map_err(|e: cbem_core::Error| Error::Usage(format!("--format {}: {e}", a.format)))?;
     let mut post = a.post.filter()?;
     let dir = model_dir(a.model.as_deref())?;
     // list_pairs reports a missing folder and an empty listing itself.
@@ -460,7 +460,7 @@ pub fn eval(
             ))
         })?;
         if (gt.width, gt.height) != (sample.left.width, sample.left.height) {
-            return Err(cbem::Error::SizeMismatch {
+            return Err(cbem_core::Error::SizeMismatch {
                 what: format!("pair {}: ground truth and left view", pair.name),
                 a_w: gt.width,
                 a_h: gt.height,
@@ -541,7 +541,7 @@ pub fn eval(
         });
         let text = serde_json::to_string_pretty(&doc)
             .map_err(|e| Error::Usage(format!("cannot render the JSON report: {e}")))?;
-        cbem::fsutil::write_atomic(path, text.as_bytes())?;
+        cbem_core::fsutil::write_atomic(path, text.as_bytes())?;
     }
     Ok(EvalSummary {
         model: dir,

@@ -5,8 +5,8 @@
 use crate::error::{Error, Result};
 use crate::model::Engine;
 use crate::ortlib;
-use crate::stream::{SampleType, Source, StripWriter, TileWriter};
-use cbem::data::raster::Plane;
+use cbem_core::data::raster::Plane;
+use cbem_core::io::stream::{SampleType, Source, StripWriter, TileWriter};
 use clap::{Args, Subcommand};
 use serde_json::json;
 use std::path::{Path, PathBuf};

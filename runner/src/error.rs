@@ -12,7 +12,7 @@ pub const ORT_HINT: &str = "run scripts/setup-ort.sh or pass --ort-lib PATH";
 pub enum Error {
     /// Reading or writing rasters, datasets or the model manifest failed (`cbem`'s own error).
     #[error(transparent)]
-    Data(#[from] cbem::Error),
+    Data(#[from] cbem_core::Error),
     /// No onnxruntime library at any of the default places.
     #[error("no onnxruntime library found (searched {searched}); {hint}", hint = ORT_HINT)]
     OrtNotFound {

@@ -14,7 +14,7 @@
 use crate::error::{Error, Result};
 use crate::model::{Engine, ViewStats};
 use crate::postfilter::{usable, WeightedMedian};
-use cbem::data::raster::Plane;
+use cbem_core::data::raster::Plane;
 
 /// Pixels a candidate's range is shrunk by on each side before the base disparity must lie
 /// inside it: the base run is itself off by a pixel or two near depth jumps, and the candidate's
@@ -235,7 +235,7 @@ fn rescore(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cbem::data::raster::INVALID_DISP;
+    use cbem_core::data::raster::INVALID_DISP;
 
     #[test]
     fn scale_lists_parse_and_resolve() {

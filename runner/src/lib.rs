@@ -16,8 +16,6 @@ pub mod postfilter;
 pub mod preview;
 pub mod resample;
 pub mod scene;
-pub mod stream;
-pub mod tiffout;
 pub mod tiling;
 
 pub use error::{Error, Result};

@@ -1,8 +1,8 @@
 //! Model folders and the onnxruntime session that runs their core graph.
 
 use crate::error::{Error, Result};
-use cbem::data::raster::Plane;
-use cbem::manifest::Manifest;
+use cbem_core::data::raster::Plane;
+use cbem_core::manifest::Manifest;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 use ort::value::{TensorElementType, TensorRef, ValueType};
@@ -42,7 +42,7 @@ pub fn default_model_dir() -> Result<PathBuf> {
     for name in ["models/default", "models/tiny"] {
         for base in &bases {
             let dir = base.join(name);
-            if dir.join(cbem::manifest::MANIFEST_FILE).is_file() {
+            if dir.join(cbem_core::manifest::MANIFEST_FILE).is_file() {
                 return Ok(std::fs::canonicalize(&dir).unwrap_or(dir));
             }
             tried.push(dir.display().to_string());
@@ -96,9 +96,9 @@ fn build_session(
 }
 
 /// Checks a listed graph file's sha256 against model.json.
-fn check_sha(dir: &Path, entry: &cbem::manifest::FileEntry) -> Result<PathBuf> {
+fn check_sha(dir: &Path, entry: &cbem_core::manifest::FileEntry) -> Result<PathBuf> {
     let path = dir.join(&entry.file);
-    let got = cbem::manifest::sha256_file(&path)?;
+    let got = cbem_core::manifest::sha256_file(&path)?;
     if got != entry.sha256 {
         return Err(Error::model(
             dir,
@@ -266,7 +266,7 @@ impl Engine {
             return Err(Error::Usage("a scale must be a positive integer".into()));
         }
         if (left.width, left.height) != (right.width, right.height) {
-            return Err(cbem::Error::SizeMismatch {
+            return Err(cbem_core::Error::SizeMismatch {
                 what: "left and right views".into(),
                 a_w: left.width,
                 a_h: left.height,

@@ -7,7 +7,7 @@
 //! (Ma et al., "Constant time weighted median filtering for stereo matching", ICCV 2013). Its
 //! effect is measured in the default model's card.
 
-use cbem::data::raster::{Plane, INVALID_DISP};
+use cbem_core::data::raster::{Plane, INVALID_DISP};
 
 /// Parameters of the weighted-median post-filter.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]

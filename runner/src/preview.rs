@@ -1,7 +1,7 @@
 //! Colour previews of disparity maps.
 
 use crate::error::Result;
-use cbem::data::raster::{colorize, write_png_rgb, Plane};
+use cbem_core::data::raster::{colorize, write_png_rgb, Plane};
 use std::path::Path;
 
 /// Height of the legend strip for an image of `height` rows: visible on small tiles, not dominant on

@@ -15,16 +15,16 @@
 
 use crate::error::{Error, Result};
 use crate::model::{Engine, ViewStats};
-use crate::stream::{tiff_tile, SampleType, Source, TileWriter};
 use crate::tiling::{run_band, Flipped, Plan, TileOut};
 use crate::{ortlib, preview};
-use cbem::data::raster::Plane;
+use cbem_core::data::raster::Plane;
+use cbem_core::io::stream::{tiff_tile, SampleType, Source, TileWriter};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Disparity written where there is no usable value (SPEC §2).
-pub const INVALID: f32 = cbem::data::raster::INVALID_DISP;
+pub const INVALID: f32 = cbem_core::data::raster::INVALID_DISP;
 
 /// The GDAL_NODATA value of every float output, as GDAL writes it.
 pub const NODATA: &str = "-999";
@@ -372,7 +372,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     let mut left = Source::open(&job.left)?;
     let mut right = Source::open(&job.right)?;
     if (left.width, left.height) != (right.width, right.height) {
-        return Err(cbem::Error::SizeMismatch {
+        return Err(cbem_core::Error::SizeMismatch {
             what: format!(
                 "left {} and right {}",
                 job.left.display(),
@@ -386,7 +386,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
         .into());
     }
     let (w, h) = (left.width, left.height);
-    let view_stats = |s: crate::stream::ScanStats| ViewStats {
+    let view_stats = |s: cbem_core::io::stream::ScanStats| ViewStats {
         mean: s.mean as f32,
         std: s.std as f32,
     };

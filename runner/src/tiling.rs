@@ -14,8 +14,8 @@
 //! model, 1024 px, 256 px tiles, max 1.3e-2 / mean 4e-4 px instead of 3.1 / 0.07 px.
 
 use crate::error::Result;
-use crate::stream::Source;
-use cbem::data::raster::Plane;
+use cbem_core::data::raster::Plane;
+use cbem_core::io::stream::Source;
 
 /// How a scene is cut into tiles.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -109,7 +109,7 @@ impl Window for Source {
     }
 
     fn window(&mut self, x0: usize, x1: usize, y0: usize, y1: usize) -> Result<Plane> {
-        Source::window(self, x0, x1, y0, y1)
+        Ok(Source::window(self, x0, x1, y0, y1)?)
     }
 }
 

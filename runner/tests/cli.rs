@@ -3,7 +3,7 @@
 //! failure mode, each asserting a single helpful `error:` line, exit code 1, no panic, and no output
 //! file left behind.
 
-use cbem::data::raster::{read_disparity, read_raster, write_raster_tiff, GeoTags};
+use cbem_core::data::raster::{read_disparity, read_raster, write_raster_tiff, GeoTags};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -351,7 +351,7 @@ fn model_with_core(dir: &Path, bytes: &[u8], fix_sha: bool) -> PathBuf {
     let text = std::fs::read_to_string(fixture("shift/model.json")).unwrap();
     let mut m: serde_json::Value = serde_json::from_str(&text).unwrap();
     if fix_sha {
-        m["core"]["sha256"] = cbem::manifest::sha256_hex(bytes).into();
+        m["core"]["sha256"] = cbem_core::manifest::sha256_hex(bytes).into();
     }
     std::fs::write(model.join("model.json"), serde_json::to_string(&m).unwrap()).unwrap();
     model
@@ -521,12 +521,12 @@ fn write_dataset(root: &Path) {
                 .map(|i| if i < n / 2 { 4.0 } else { -999.0 })
                 .collect(),
         };
-        let gt = cbem::data::raster::Plane {
+        let gt = cbem_core::data::raster::Plane {
             width: W as usize,
             height: H as usize,
             data,
         };
-        cbem::data::raster::write_disparity_tiff(
+        cbem_core::data::raster::write_disparity_tiff(
             &root.join("disp").join(format!("{name}.tif")),
             &gt,
             None,

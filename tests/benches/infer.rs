@@ -3,11 +3,11 @@
 //! Medians of 5 runs after one warm-up, 2 threads for both.
 
 use candle_core::Device;
-use cbem::config::ModelConfig;
-use cbem::metrics::median;
-use cbem::train::{build_model, plane_tensor};
+use cbem_core::metrics::median;
+use cbem_nn::config::ModelConfig;
 use cbem_runner::model::Engine;
 use cbem_tests::textured_pair;
+use cbem_train::train::{build_model, plane_tensor};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -17,8 +17,8 @@ fn main() -> anyhow::Result<()> {
         .find(|a| !a.starts_with('-'))
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/tiny"));
-    let manifest = cbem::manifest::Manifest::load(&dir)?;
-    let rc: cbem::train::RunConfig = serde_json::from_value(manifest.config.clone())?;
+    let manifest = cbem_core::manifest::Manifest::load(&dir)?;
+    let rc: cbem_train::train::RunConfig = serde_json::from_value(manifest.config.clone())?;
     let mc: ModelConfig = rc.model;
     let (mut vm, model) = build_model(&mc)?;
     let weights = manifest

@@ -3,9 +3,9 @@
 //! single-stage preset's loss is untouched by the cascade's loss code.
 
 use candle_core::{Device, Tensor};
-use cbem::config::{ModelConfig, TrainConfig};
-use cbem::train::{build_model, forward_loss, named_vars, plane_tensor, seeded_init, Adam};
+use cbem_nn::config::{ModelConfig, TrainConfig};
 use cbem_tests::textured_pair;
+use cbem_train::train::{build_model, forward_loss, named_vars, plane_tensor, seeded_init, Adam};
 
 fn pair(w: usize, h: usize, shift: f32) -> (Tensor, Tensor) {
     let dev = Device::Cpu;
@@ -60,7 +60,7 @@ fn single_stage_loss_is_the_original_loss() {
     seeded_init(&vm, 6).unwrap();
     let (l, r) = pair(64, 64, 3.0);
     let (out, parts) = forward_loss(&model, &l, &r, &tc.loss).unwrap();
-    let want = cbem::loss::unsupervised(&l, &r, &out.disp, &tc.loss, mc.dmax).unwrap();
+    let want = cbem_nn::loss::unsupervised(&l, &r, &out.disp, &tc.loss, mc.dmax).unwrap();
     assert_eq!(
         parts.total.to_scalar::<f32>().unwrap(),
         want.total.to_scalar::<f32>().unwrap()

@@ -12,10 +12,10 @@
 //! of 8.
 
 use candle_core::{Device, Tensor};
-use cbem::cbem::{build_cbem, CbemConfig, CbemModel, INPUTS, OUTPUT};
-use cbem::train::{plane_tensor, seeded_init};
 use cbem_export::{Dim, GraphBuilder};
 use cbem_tests::{abs_diff, run_onnx, textured_pair};
+use cbem_train::cbem::{build_cbem, CbemConfig, CbemModel, INPUTS, OUTPUT};
+use cbem_train::train::{plane_tensor, seeded_init};
 use std::collections::HashMap;
 
 const TOL: f32 = 1e-5;

@@ -7,25 +7,25 @@
 //! (a wrong padding, shift sign or resize mode shows up as >= 1e-2 px).
 
 use candle_core::Device;
-use cbem::model::CoreModel;
-use cbem::train::{load_run, plane_tensor, tensor_plane};
+use cbem_nn::model::CoreModel;
 use cbem_runner::model::{Engine, ViewStats};
 use cbem_tests::{abs_diff, textured_pair, write_untrained_run};
+use cbem_train::train::{load_run, plane_tensor, tensor_plane};
 
 const DISP_TOL: f32 = 1e-4;
 
 fn candle_forward(
     model: &CoreModel,
-    l: &cbem::data::raster::Plane,
-    r: &cbem::data::raster::Plane,
+    l: &cbem_core::data::raster::Plane,
+    r: &cbem_core::data::raster::Plane,
 ) -> (Vec<f32>, Vec<f32>) {
     candle_forward_with(model, l, r, None)
 }
 
 fn candle_forward_with(
     model: &CoreModel,
-    l: &cbem::data::raster::Plane,
-    r: &cbem::data::raster::Plane,
+    l: &cbem_core::data::raster::Plane,
+    r: &cbem_core::data::raster::Plane,
     stats: Option<(ViewStats, ViewStats)>,
 ) -> (Vec<f32>, Vec<f32>) {
     let dev = Device::Cpu;
@@ -52,7 +52,7 @@ fn exported_core_matches_candle_on_two_sizes() {
     let run = tmp.path().join("run");
     let out = tmp.path().join("model");
     write_untrained_run(&run, "tiny", 11).unwrap();
-    cbem::exporter::export_run(&run, &out, "tiny").unwrap();
+    cbem_train::exporter::export_run(&run, &out, "tiny").unwrap();
     let (_, _, model) = load_run(&run).unwrap();
     let env = cbem_tests::ort_env();
     let mut engine = Engine::load(env, &out, 2).unwrap();
@@ -76,7 +76,7 @@ fn exported_core_matches_candle_with_given_stats_and_defaults_to_per_image() {
     let run = tmp.path().join("run");
     let out = tmp.path().join("model");
     write_untrained_run(&run, "tiny", 12).unwrap();
-    cbem::exporter::export_run(&run, &out, "tiny").unwrap();
+    cbem_train::exporter::export_run(&run, &out, "tiny").unwrap();
     let (_, _, model) = load_run(&run).unwrap();
     let mut engine = Engine::load(cbem_tests::ort_env(), &out, 2).unwrap();
     assert!(engine.has_stats(), "an exported graph has the stats inputs");
@@ -112,7 +112,7 @@ fn exported_core_matches_candle_with_given_stats_and_defaults_to_per_image() {
     );
     // Feeding each plane's own statistics reproduces the default up to f32 rounding of the
     // statistics (the graph's own are f32 reductions, these are f64 sums rounded once).
-    let own = |p: &cbem::data::raster::Plane| {
+    let own = |p: &cbem_core::data::raster::Plane| {
         let n = p.data.len() as f64;
         let m = p.data.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
         let v = p

@@ -2,12 +2,12 @@
 //! a fixture written in that layout, smooth-L1 training lowers the error against the ground
 //! truth, and `init_from` starts another run from the pretrained weights.
 
-use cbem::config::{ModelConfig, TrainConfig};
-use cbem::data::dataset::{list_pairs, load_sample, Format};
-use cbem::data::raster::{write_pfm, write_raster_png};
-use cbem::data::synth::{domain, generate_pair};
-use cbem::metrics::DispStats;
-use cbem::train::{load_run, plane_tensor, tensor_plane, train, RunConfig, TrainOptions};
+use cbem_core::data::dataset::{list_pairs, load_sample, Format};
+use cbem_core::data::raster::{write_pfm, write_raster_png};
+use cbem_core::data::synth::{domain, generate_pair};
+use cbem_core::metrics::DispStats;
+use cbem_nn::config::{ModelConfig, TrainConfig};
+use cbem_train::train::{load_run, plane_tensor, tensor_plane, train, RunConfig, TrainOptions};
 use std::path::Path;
 
 /// Two synthetic pairs written as SceneFlow writes its frames.

@@ -2,14 +2,14 @@
 //! writes its run folder, a second call skips finished steps, the fine-tuning stops early by its
 //! rule and resumes bit-exactly, and the exported folder carries the fine-tuned core and CBEM.
 
-use cbem::cbem::{CbemConfig, CbemRunConfig, CbemTrainConfig};
-use cbem::config::{ModelConfig, TrainConfig};
-use cbem::data::synth::{domain, write_us3d};
-use cbem::finetune::{finetune, FinetuneConfig, FinetuneOptions, FinetuneRunConfig};
-use cbem::manifest::Manifest;
-use cbem::routine::{run, Routine, Stage};
-use cbem::train::RunConfig;
+use cbem_core::data::synth::{domain, write_us3d};
+use cbem_core::manifest::Manifest;
+use cbem_nn::config::{ModelConfig, TrainConfig};
 use cbem_tests::weights;
+use cbem_train::cbem::{CbemConfig, CbemRunConfig, CbemTrainConfig};
+use cbem_train::finetune::{finetune, FinetuneConfig, FinetuneOptions, FinetuneRunConfig};
+use cbem_train::routine::{run, Routine, Stage};
+use cbem_train::train::RunConfig;
 use std::path::Path;
 
 fn data(dir: &Path, dom: &str, seed: u64, pairs: usize) {

@@ -7,8 +7,8 @@
 //! patched into the header), which is what makes one forward pass possible. Files whose raw size
 //! could pass 3 GiB are written as BigTIFF, which GDAL and QGIS read like classic TIFF.
 
+use crate::data::raster::GeoTags;
 use crate::error::{Error, Result};
-use cbem::data::raster::GeoTags;
 use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -64,12 +64,12 @@ struct TiffFile {
 impl TiffFile {
     fn create(path: &Path, width: usize, height: usize, raw_bytes: u64) -> Result<TiffFile> {
         if width == 0 || height == 0 || u32::try_from(width.max(height)).is_err() {
-            return Err(Error::Usage(format!(
+            return Err(Error::Invalid(format!(
                 "{}: bad output size {width}x{height}",
                 path.display()
             )));
         }
-        let tmp = cbem::fsutil::temp_path(path);
+        let tmp = crate::fsutil::temp_path(path);
         let file = File::create(&tmp).map_err(|e| io_err(path, e))?;
         let big = raw_bytes > (3u64 << 30);
         let mut f = TiffFile {
@@ -349,7 +349,7 @@ impl StripWriter {
         if !samples.is_multiple_of(self.width)
             || self.rows_done + samples / self.width > self.height
         {
-            return Err(Error::Usage(format!(
+            return Err(Error::Invalid(format!(
                 "{}: {samples} samples do not continue a {}x{} image at row {}",
                 self.file.path.display(),
                 self.width,
@@ -386,7 +386,7 @@ impl StripWriter {
     /// Writes the last strip and the IFD, syncs, and renames the file into place.
     pub fn finish(mut self) -> Result<()> {
         if self.rows_done != self.height {
-            return Err(Error::Usage(format!(
+            return Err(Error::Invalid(format!(
                 "{}: only {} of {} rows were written",
                 self.file.path.display(),
                 self.rows_done,
@@ -460,13 +460,13 @@ impl TileWriter {
         geo: Option<&GeoTags>,
     ) -> Result<TileWriter> {
         if tile_w == 0 || tile_h == 0 || tile_w % 16 != 0 || tile_h % 16 != 0 {
-            return Err(Error::Usage(format!(
+            return Err(Error::Invalid(format!(
                 "{}: TIFF tiles must be positive multiples of 16, not {tile_w}x{tile_h}",
                 path.display()
             )));
         }
         if u32::try_from(tile_w.max(tile_h)).is_err() {
-            return Err(Error::Usage(format!(
+            return Err(Error::Invalid(format!(
                 "{}: tile {tile_w}x{tile_h} is too large",
                 path.display()
             )));
@@ -543,7 +543,7 @@ impl TileWriter {
             || x0 + w > self.width
             || y0 + h > self.height
         {
-            return Err(Error::Usage(format!(
+            return Err(Error::Invalid(format!(
                 "{}: a {w}x{h} rectangle of {n} {sample:?} samples at ({x0}, {y0}) does not fit a {}x{} {:?} image",
                 self.file.path.display(),
                 self.width,
@@ -622,7 +622,7 @@ impl TileWriter {
     }
 
     fn overlap(&self, idx: usize) -> Error {
-        Error::Usage(format!(
+        Error::Invalid(format!(
             "{}: tile {idx} received overlapping pixels",
             self.file.path.display()
         ))
@@ -631,7 +631,7 @@ impl TileWriter {
     /// Writes the IFD, syncs, and renames the file into place; fails if any tile is incomplete.
     pub fn finish(self) -> Result<()> {
         if self.done != self.offsets.len() {
-            return Err(Error::Usage(format!(
+            return Err(Error::Invalid(format!(
                 "{}: only {} of {} tiles were written",
                 self.file.path.display(),
                 self.done,
@@ -696,10 +696,10 @@ mod tests {
         }
         assert!(wr.rows_per_strip() < h, "the test must span several strips");
         wr.finish().unwrap();
-        let back = cbem::data::raster::read_disparity(&path).unwrap();
+        let back = crate::data::raster::read_disparity(&path).unwrap();
         assert_eq!((back.width, back.height), (w, h));
         assert_eq!(back.data, data);
-        let raster_geo = crate::stream::Source::open(&path).unwrap().geo;
+        let raster_geo = crate::io::stream::Source::open(&path).unwrap().geo;
         assert_eq!(raster_geo.as_ref(), Some(&geo));
         let mut dec = Decoder::new(File::open(&path).unwrap()).unwrap();
         let nodata = dec.get_tag(Tag::GdalNodata).unwrap().into_string().unwrap();
@@ -770,7 +770,7 @@ mod tests {
         // Processing tiles equal to TIFF tiles: nothing is ever left pending.
         let pending = tiled_f32(&path, (w, h), (32, 32), 32, false, &data, Some(&geo));
         assert_eq!(pending, 0, "aligned tiles must be written at once");
-        let back = cbem::data::raster::read_disparity(&path).unwrap();
+        let back = crate::data::raster::read_disparity(&path).unwrap();
         assert_eq!((back.width, back.height), (w, h));
         assert_eq!(back.data, data);
         let mut dec = Decoder::new(File::open(&path).unwrap()).unwrap();
@@ -783,7 +783,7 @@ mod tests {
             DecodingResult::F32(v) => assert_eq!(v, data),
             other => panic!("not f32: {:?}", std::mem::discriminant(&other)),
         }
-        let src = crate::stream::Source::open(&path).unwrap();
+        let src = crate::io::stream::Source::open(&path).unwrap();
         assert_eq!(src.geo.as_ref(), Some(&geo));
         assert_eq!(src.bit_depth, 32);
     }
@@ -798,7 +798,7 @@ mod tests {
         let pending = tiled_f32(&path, (w, h), (16, 32), 8, true, &data, None);
         assert!(pending > 0);
         assert_eq!(
-            cbem::data::raster::read_disparity(&path).unwrap().data,
+            crate::data::raster::read_disparity(&path).unwrap().data,
             data
         );
         let mut wr =

@@ -66,10 +66,6 @@ pub enum Error {
         /// The underlying error.
         source: serde_json::Error,
     },
-    /// An error from candle (training side only).
-    #[cfg(feature = "train")]
-    #[error("candle: {0}")]
-    Candle(#[from] candle_core::Error),
 }
 
 /// The library's result alias.

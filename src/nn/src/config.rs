@@ -1,7 +1,7 @@
 //! Typed configurations with named presets. The resolved configuration is saved with every
 //! checkpoint and export, so a run can always be reproduced or resumed from its folder alone.
 
-use crate::error::{Error, Result};
+use cbem_core::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 
 /// Architecture of the core model.

@@ -13,15 +13,7 @@
 //!   (4 px) rather than by dmax, so that the input means the same thing for models of any range
 //!   and is O(1) where it matters (sigma of 0.5 to a few px separates right from wrong).
 
-use crate::data::dataset::{list_pairs, load_sample, Format, StereoSample};
-use crate::data::raster::Plane;
 use crate::error::{Error, Result};
-use crate::fsutil;
-use crate::manifest::{sha256_file, FileEntry, Manifest};
-use crate::metrics::gt_valid;
-use crate::model::CoreModel;
-use crate::nn::{self, act, Act, Conv2d, Emit, EmitResult};
-use crate::ops;
 use crate::train::{
     checkpoint, files, load_run, named_vars, plane_tensor, planes_to_tensor, read_json,
     save_tensors, seeded_init, step_rng, tensor_plane, truncate_log, var_tensors, write_json, Adam,
@@ -29,7 +21,15 @@ use crate::train::{
 };
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
+use cbem_core::data::dataset::{list_pairs, load_sample, Format, StereoSample};
+use cbem_core::data::raster::Plane;
+use cbem_core::fsutil;
+use cbem_core::manifest::{sha256_file, FileEntry, Manifest};
+use cbem_core::metrics::gt_valid;
 use cbem_export::{Dim, GraphBuilder};
+use cbem_nn::model::CoreModel;
+use cbem_nn::nn::{self, act, Act, Conv2d, Emit, EmitResult};
+use cbem_nn::ops;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -460,7 +460,10 @@ fn cbem_batch(
 
 /// Loads every pair of a labelled folder.
 pub fn load_labelled(dir: &Path, format: Format) -> Result<Vec<StereoSample>> {
-    list_pairs(dir, format)?.iter().map(load_sample).collect()
+    Ok(list_pairs(dir, format)?
+        .iter()
+        .map(load_sample)
+        .collect::<cbem_core::Result<_>>()?)
 }
 
 /// Trains CBEM with the core of `rc.core` frozen (or continues with `opts.resume`): weighted BCE
@@ -616,13 +619,13 @@ pub fn evaluate(core: &CoreModel, cbem: &CbemModel, samples: &[StereoSample]) ->
         pred.extend_from_slice(&p.disp.data);
         gt.extend_from_slice(&p.gt.data);
     }
-    let mut st = crate::metrics::DispStats::default();
+    let mut st = cbem_core::metrics::DispStats::default();
     st.accumulate(&pred, &gt, -dmax, dmax);
     Ok(CbemEval {
         pairs: data.len(),
         bad1: st.bad1(),
-        auroc_cbem: crate::metrics::auroc(&score, &pred, &gt, -dmax, dmax),
-        auroc_sigma: crate::metrics::auroc(&sigma, &pred, &gt, -dmax, dmax),
+        auroc_cbem: cbem_core::metrics::auroc(&score, &pred, &gt, -dmax, dmax),
+        auroc_sigma: cbem_core::metrics::auroc(&sigma, &pred, &gt, -dmax, dmax),
     })
 }
 

@@ -745,7 +745,7 @@ mod tests {
         let mut cfg = ModelConfig::preset("tiny3").unwrap();
         cfg.full_refine = Some(4);
         let m = CoreModel::new(vb, &cfg).unwrap();
-        crate::train::seeded_init(&vm, 3).unwrap();
+        crate::init::seeded_init(&vm, 3).unwrap();
         let l = Tensor::rand(0f32, 1., (1, 1, 40, 52), &dev).unwrap();
         let r = Tensor::rand(0f32, 1., (1, 1, 40, 52), &dev).unwrap();
         let o = m.forward(&l, &r).unwrap();

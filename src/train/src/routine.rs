@@ -7,8 +7,8 @@
 use crate::cbem::{train_cbem, CbemRunConfig, CbemTrainOptions, CBEM_WEIGHTS};
 use crate::error::{Error, Result};
 use crate::finetune::{finetune, FinetuneConfig, FinetuneOptions, FinetuneRunConfig};
-use crate::manifest::Manifest;
 use crate::train::{files, read_json, train, RunConfig, TrainOptions};
+use cbem_core::manifest::Manifest;
 use std::path::{Path, PathBuf};
 
 /// One step of the routine.

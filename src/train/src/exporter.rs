@@ -2,9 +2,9 @@
 //! (`core.onnx`, `core.safetensors`, `model.json` with checksums, config and provenance).
 
 use crate::error::{Error, Result};
-use crate::fsutil;
-use crate::manifest::{sha256_file, DispRange, FileEntry, Manifest, FORMAT_VERSION};
 use crate::train::{files, load_run, named_vars, read_json, save_tensors, Latest};
+use cbem_core::fsutil;
+use cbem_core::manifest::{sha256_file, DispRange, FileEntry, Manifest, FORMAT_VERSION};
 use std::collections::HashMap;
 use std::path::Path;
 

@@ -2,23 +2,23 @@
 //! the chunks (tiles or strips) a window touches, so that peak memory depends on the window and
 //! the chunk size, never on the scene's width or height.
 //!
-//! `cbem::data::raster` decodes whole images, which is right for training tiles but not for
+//! `crate::data::raster` decodes whole images, which is right for training tiles but not for
 //! satellite scenes tens of thousands of pixels on a side; this is the runner's own streaming
 //! counterpart with the same conventions (intensity normalisation, GeoTIFF tags). The writers
-//! live in [`crate::tiffout`] and are re-exported here.
+//! live in [`crate::io::tiffout`] and are re-exported here.
 
+use crate::data::raster::{GeoTags, Plane};
 use crate::error::{Error, Result};
-use cbem::data::raster::{GeoTags, Plane};
 use std::fs::File;
 use std::io::{BufReader, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use tiff::decoder::{ChunkType, Decoder, DecodingResult, Limits};
 use tiff::tags::Tag;
 
-pub use crate::tiffout::{tiff_tile, SampleType, StripWriter, TileWriter};
+pub use crate::io::tiffout::{tiff_tile, SampleType, StripWriter, TileWriter};
 
 fn decode_err(path: &Path, msg: impl Into<String>) -> Error {
-    cbem::Error::Decode {
+    Error::Decode {
         path: path.to_path_buf(),
         msg: msg.into(),
     }
@@ -26,7 +26,7 @@ fn decode_err(path: &Path, msg: impl Into<String>) -> Error {
 }
 
 fn unsupported(path: &Path, msg: impl Into<String>) -> Error {
-    cbem::Error::Unsupported {
+    Error::Unsupported {
         path: path.to_path_buf(),
         msg: msg.into(),
     }
@@ -137,7 +137,7 @@ impl Source {
         let magic = &magic[..n];
         if magic.starts_with(b"\x89PNG") {
             drop(file);
-            let raster = cbem::data::raster::read_raster(path)?;
+            let raster = crate::data::raster::read_raster(path)?;
             let plane = raster.intensity(path)?;
             return Ok(Source {
                 path: path.to_path_buf(),
@@ -294,7 +294,7 @@ impl Source {
     pub fn window(&mut self, x0: usize, x1: usize, y0: usize, y1: usize) -> Result<Plane> {
         let (x1, y1) = (x1.min(self.width), y1.min(self.height));
         if x0 >= x1 || y0 >= y1 {
-            return Err(Error::Usage(format!(
+            return Err(Error::Invalid(format!(
                 "empty window {x0}..{x1} x {y0}..{y1}"
             )));
         }
@@ -383,7 +383,7 @@ impl Source {
             }
         }
         if let Some((y, x)) = first {
-            return Err(cbem::Error::NonFinite {
+            return Err(Error::NonFinite {
                 path: self.path.clone(),
                 count: bad,
                 x,
@@ -468,7 +468,7 @@ impl TiffChunks {
         let nrows = self.chunk_h.min(f.h - y0);
         let (k0, k1) = (keep.0.max(cx0), keep.1.min(cx0 + self.chunk_w).min(f.w));
         if k0 >= k1 {
-            return Err(Error::Usage(format!(
+            return Err(Error::Invalid(format!(
                 "chunk {cx},{cy} has no columns in {}..{}",
                 keep.0, keep.1
             )));
@@ -582,7 +582,7 @@ fn read_geo<R: std::io::Read + std::io::Seek>(
     path: &Path,
     dec: &mut Decoder<R>,
 ) -> Result<Option<GeoTags>> {
-    Ok(cbem::data::raster::read_geo(path, dec)?)
+    Ok(crate::data::raster::read_geo(path, dec)?)
 }
 
 #[cfg(test)]
@@ -664,7 +664,7 @@ mod tests {
         tiled_rgb16(&path, w, h, 16, |x, y, b| {
             ((x * 911 + y * 37 + b * 5000) % 65536) as u16
         });
-        let whole = cbem::data::raster::read_raster(&path)
+        let whole = crate::data::raster::read_raster(&path)
             .unwrap()
             .intensity(&path)
             .unwrap();
@@ -702,7 +702,7 @@ mod tests {
         tiled_rgb16(&path, w, h, 16, |x, y, b| {
             ((x * 911 + y * 37 + b * 5000) % 65536) as u16
         });
-        let whole = cbem::data::raster::read_raster(&path)
+        let whole = crate::data::raster::read_raster(&path)
             .unwrap()
             .intensity(&path)
             .unwrap();
@@ -741,7 +741,7 @@ mod tests {
             .unwrap();
         img.rows_per_strip(3).unwrap();
         img.write_data(&data).unwrap();
-        let whole = cbem::data::raster::read_raster(&path)
+        let whole = crate::data::raster::read_raster(&path)
             .unwrap()
             .intensity(&path)
             .unwrap();

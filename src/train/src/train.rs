@@ -3,18 +3,19 @@
 //! JSONL log and a PNG plot of the curves. `resume` continues exactly where a run stopped: the
 //! per-step random streams are derived from (seed, step), so no RNG state needs saving.
 
-use crate::config::{ModelConfig, TrainConfig};
-use crate::data::augment::{center_crop, random_crop, PhotometricAug};
-use crate::data::dataset::{list_pairs, load_sample, Format, StereoSample};
-use crate::data::raster::Plane;
 use crate::error::{Error, Result};
-use crate::fsutil;
-use crate::loss;
-use crate::metrics::DispStats;
-use crate::model::CoreModel;
 use crate::plot;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use cbem_core::data::augment::{center_crop, random_crop, PhotometricAug};
+use cbem_core::data::dataset::{list_pairs, load_sample, Format, StereoSample};
+use cbem_core::data::raster::Plane;
+use cbem_core::fsutil;
+use cbem_core::metrics::DispStats;
+use cbem_nn::config::{ModelConfig, TrainConfig};
+pub use cbem_nn::init::{named_vars, seeded_init};
+use cbem_nn::loss;
+use cbem_nn::model::CoreModel;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -83,7 +84,7 @@ pub(crate) fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
         path: path.to_path_buf(),
         source,
     })?;
-    fsutil::write_atomic(path, text.as_bytes())
+    Ok(fsutil::write_atomic(path, text.as_bytes())?)
 }
 
 /// Saves named tensors as safetensors atomically.
@@ -94,46 +95,6 @@ pub fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<()
         return Err(e.into());
     }
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
-}
-
-/// Named variables of a VarMap, sorted by name (deterministic order for init and the optimizer).
-pub fn named_vars(vm: &VarMap) -> Vec<(String, Var)> {
-    let mut v: Vec<(String, Var)> = vm
-        .data()
-        .lock()
-        .expect("varmap lock")
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0));
-    v
-}
-
-/// Re-initialises every variable from `seed`: Kaiming-normal weights (fan-in, ReLU gain), zero
-/// biases. candle's CPU RNG cannot be seeded, and a run must be reproducible.
-pub fn seeded_init(vm: &VarMap, seed: u64) -> Result<()> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_1417);
-    for (name, var) in named_vars(vm) {
-        let shape = var.shape().clone();
-        let n = shape.elem_count();
-        let data: Vec<f32> =
-            if name.ends_with(".weight") && !crate::model::ZERO_INIT.contains(&name.as_str()) {
-                let fan_in = (n / shape.dims()[0]).max(1) as f32;
-                let std = (2.0 / fan_in).sqrt();
-                (0..n)
-                    .map(|_| {
-                        // Box-Muller
-                        let u1: f32 = rng.random::<f32>().max(1e-12);
-                        let u2: f32 = rng.random::<f32>();
-                        std * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f32::consts::PI * u2).cos()
-                    })
-                    .collect()
-            } else {
-                vec![0.0; n]
-            };
-        var.set(&Tensor::from_vec(data, shape, var.device())?)?;
-    }
-    Ok(())
 }
 
 /// Adam (Kingma & Ba) with bias correction; its moments are saved with every checkpoint.
@@ -228,7 +189,10 @@ impl TrainData {
     /// Loads every pair of a folder; the last `val_fraction` of the sorted pairs are held out.
     pub fn load(dir: &Path, format: Format, val_fraction: f32) -> Result<Self> {
         let pairs = list_pairs(dir, format)?;
-        let mut samples = pairs.iter().map(load_sample).collect::<Result<Vec<_>>>()?;
+        let mut samples = pairs
+            .iter()
+            .map(load_sample)
+            .collect::<cbem_core::Result<Vec<_>>>()?;
         let n_val = if samples.len() >= 2 {
             ((samples.len() as f32 * val_fraction).ceil() as usize).clamp(1, samples.len() - 1)
         } else {
@@ -307,7 +271,7 @@ pub(crate) fn make_batch_gt(
                 ))
             })?;
             for &g in &gt.data {
-                let ok = crate::metrics::gt_valid(g, -dmax, dmax);
+                let ok = cbem_core::metrics::gt_valid(g, -dmax, dmax);
                 gts.push(if ok { g } else { 0.0 });
                 valid.push(if ok { 1f32 } else { 0.0 });
             }
@@ -377,8 +341,8 @@ pub fn forward_loss(
     model: &CoreModel,
     l: &Tensor,
     r: &Tensor,
-    lc: &crate::config::LossConfig,
-) -> Result<(crate::model::CoreOutput, loss::LossParts)> {
+    lc: &cbem_nn::config::LossConfig,
+) -> Result<(cbem_nn::model::CoreOutput, loss::LossParts)> {
     let dmax = model.config().dmax;
     if !lc.occlusion {
         let out = model.forward(l, r)?;
@@ -391,11 +355,11 @@ pub fn forward_loss(
     }
     // The right view's pass only feeds the (gradient-free) mask: a separate forward keeps the
     // backward pass at the cost of the left view alone.
-    let back = model.forward(&crate::ops::flip_x(r)?, &crate::ops::flip_x(l)?)?;
+    let back = model.forward(&cbem_nn::ops::flip_x(r)?, &cbem_nn::ops::flip_x(l)?)?;
     let right: Vec<Tensor> = back
         .stages
         .iter()
-        .map(|st| crate::ops::flip_x(&st.disp.detach()))
+        .map(|st| cbem_nn::ops::flip_x(&st.disp.detach()))
         .collect::<candle_core::Result<_>>()?;
     let out = model.forward(l, r)?;
     let parts = loss::cascade(l, r, &out.stages, Some(&right), lc, dmax)?;
@@ -471,7 +435,7 @@ pub(crate) fn truncate_log(path: &Path, step: usize) -> Result<()> {
     if !out.is_empty() {
         out.push('\n');
     }
-    fsutil::write_atomic(path, out.as_bytes())
+    Ok(fsutil::write_atomic(path, out.as_bytes())?)
 }
 
 /// The progress bar of a training loop (rate and ETA), at `done` of `total` steps; hidden when

@@ -1,13 +1,13 @@
 //! `cbem bench`: timings that guide presets and kernels. Medians over repeated runs, measured in
 //! one process so the figures can be compared side by side.
 
-use crate::config::{ModelConfig, TrainConfig};
 use crate::error::Result;
 use crate::train::{build_model, named_vars, seeded_init, Adam};
 use candle_core::{Device, Tensor};
+use cbem_nn::config::{ModelConfig, TrainConfig};
 use std::time::Instant;
 
-pub use crate::metrics::median;
+pub use cbem_core::metrics::median;
 
 /// Peak resident memory of this process so far, in MiB (VmHWM), if the OS reports it.
 pub fn peak_rss_mib() -> Option<f64> {
@@ -133,8 +133,8 @@ pub fn layer_table(
     batch: usize,
     iters: usize,
 ) -> Result<Vec<LayerTiming>> {
-    use crate::ops;
     use candle_core::Var;
+    use cbem_nn::ops;
     let mc = ModelConfig::preset(preset)?;
     let c = mc.feat_channels;
     let mut shapes: Vec<(String, Vec<usize>, Vec<usize>, usize)> = Vec::new();

@@ -2,8 +2,8 @@
 //! documented). Left panel: training loss (grey, raw; blue, moving average) and validation loss
 //! (red dots), on a log scale. Right panel: validation EPE (green) when ground truth exists.
 
-use crate::data::raster::write_png_rgb;
 use crate::error::{Error, Result};
+use cbem_core::data::raster::write_png_rgb;
 use std::path::Path;
 
 const W: usize = 900;
@@ -177,5 +177,5 @@ pub fn plot_log(log: &Path, png: &Path) -> Result<()> {
             c.dot(p.map(s, v), [20, 150, 60]);
         }
     }
-    write_png_rgb(png, W, H, &c.px)
+    Ok(write_png_rgb(png, W, H, &c.px)?)
 }

@@ -9,13 +9,7 @@
 //! plus the fine-tuning schedule and the two runs it came from.
 
 use crate::cbem::{load_cbem_run, CbemModel};
-use crate::config::TrainConfig;
-use crate::data::augment::center_crop;
-use crate::data::dataset::Format;
 use crate::error::{Error, Result};
-use crate::loss;
-use crate::metrics::DispStats;
-use crate::model::{CoreModel, CoreOutput};
 use crate::plot;
 use crate::train::{
     checkpoint, files, forward_loss, load_run, make_batch, named_vars, plane_tensor, read_json,
@@ -23,6 +17,12 @@ use crate::train::{
     RunConfig, TrainData,
 };
 use candle_core::{DType, Device, Tensor};
+use cbem_core::data::augment::center_crop;
+use cbem_core::data::dataset::Format;
+use cbem_core::metrics::DispStats;
+use cbem_nn::config::TrainConfig;
+use cbem_nn::loss;
+use cbem_nn::model::{CoreModel, CoreOutput};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -155,7 +155,7 @@ pub fn selfsup_loss(out: &CoreOutput, mask: &Tensor) -> Result<Tensor> {
 fn validate(
     core: &CoreModel,
     cbem: &CbemModel,
-    val: &[crate::data::dataset::StereoSample],
+    val: &[cbem_core::data::dataset::StereoSample],
     threshold: f32,
 ) -> Result<(f32, f32, Option<DispStats>)> {
     let dev = Device::Cpu;
@@ -218,7 +218,7 @@ pub fn finetune(rc: &FinetuneRunConfig, opts: &FinetuneOptions) -> Result<Finetu
     }
     if !ft
         .crop
-        .is_multiple_of(crate::config::ModelConfig::SIZE_MULTIPLE)
+        .is_multiple_of(cbem_nn::config::ModelConfig::SIZE_MULTIPLE)
     {
         return Err(Error::Invalid(format!(
             "crop {} must be a multiple of 32",

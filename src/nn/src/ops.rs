@@ -60,7 +60,7 @@ pub fn conv3d(
 
 /// Stride-1 conv3d from candle's conv2d: the kd depth-shifted slices of the input stacked into
 /// channels (SPEC §8). Exact, but slow; the reference path of `CBEM_CONV=candle`.
-pub(crate) fn conv3d_stacked(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
+pub fn conv3d_stacked(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
     let (b, c, d, h, wd) = x.dims5()?;
     let (o, ci, kd, kh, kw) = w.dims5()?;
     let xp = if pad > 0 {

@@ -1,13 +1,13 @@
 //! `cbem`: synthesise data, train the core model without ground truth, export it to ONNX.
 
 use anyhow::{bail, Context, Result};
-use cbem::cbem::{CbemConfig, CbemRunConfig, CbemTrainConfig};
-use cbem::config::{ModelConfig, TrainConfig};
-use cbem::data::dataset::{list_pairs, load_sample, Format};
-use cbem::data::synth::{domain as synth_domain, write_us3d};
-use cbem::finetune::{FinetuneConfig, FinetuneRunConfig};
-use cbem::metrics::{DispStats, EvalReport};
-use cbem::train::{RunConfig, TrainOptions};
+use cbem_core::data::dataset::{list_pairs, load_sample, Format};
+use cbem_core::data::synth::{domain as synth_domain, write_us3d};
+use cbem_core::metrics::{DispStats, EvalReport};
+use cbem_nn::config::{ModelConfig, TrainConfig};
+use cbem_train::cbem::{CbemConfig, CbemRunConfig, CbemTrainConfig};
+use cbem_train::finetune::{FinetuneConfig, FinetuneRunConfig};
+use cbem_train::train::{RunConfig, TrainOptions};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -380,7 +380,7 @@ fn run(cli: Cli) -> Result<()> {
             ft_threshold,
             export,
         } => {
-            let mut rc = if resume && out.join(cbem::train::files::CONFIG).is_file() {
+            let mut rc = if resume && out.join(cbem_train::train::files::CONFIG).is_file() {
                 RunConfig::load(&out)?
             } else {
                 let mut model = ModelConfig::preset(&preset)?;
@@ -447,7 +447,7 @@ fn run(cli: Cli) -> Result<()> {
             std::fs::create_dir_all(&out)
                 .with_context(|| format!("cannot create {}", out.display()))?;
             if let Some(stages) = stages {
-                let stages = cbem::routine::parse_stages(&stages)?;
+                let stages = cbem_train::routine::parse_stages(&stages)?;
                 let cbem_rc = labelled.map(|l| -> Result<CbemRunConfig> {
                     let mut train = CbemTrainConfig::preset(&cbem_preset);
                     if let Some(v) = cbem_steps {
@@ -479,13 +479,13 @@ fn run(cli: Cli) -> Result<()> {
                 let core_dir = out.join("core");
                 std::fs::create_dir_all(&core_dir)?;
                 if !core_dir.join("provenance.json").is_file() {
-                    cbem::fsutil::write_atomic(
+                    cbem_core::fsutil::write_atomic(
                         &core_dir.join("provenance.json"),
                         prov.to_string().as_bytes(),
                     )?;
                 }
                 let t = Instant::now();
-                let r = cbem::routine::Routine {
+                let r = cbem_train::routine::Routine {
                     out: out.clone(),
                     stages,
                     name: rc.model.preset.clone(),
@@ -495,7 +495,7 @@ fn run(cli: Cli) -> Result<()> {
                     export: export.clone(),
                     progress: !quiet,
                 };
-                let m = cbem::routine::run(&r)?;
+                let m = cbem_train::routine::run(&r)?;
                 println!(
                     "routine done in {:.1}s (this session){}",
                     t.elapsed().as_secs_f64(),
@@ -521,7 +521,7 @@ fn run(cli: Cli) -> Result<()> {
             };
             let prov = match prev {
                 Some(mut p) if p.is_object() => {
-                    let done = cbem::train::steps_done(&out).unwrap_or(0);
+                    let done = cbem_train::train::steps_done(&out).unwrap_or(0);
                     let entry = serde_json::json!({"command": this["command"], "threads": this["threads"], "from_step": done});
                     match p.get_mut("resumed").and_then(|r| r.as_array_mut()) {
                         Some(list) => list.push(entry),
@@ -531,7 +531,7 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 _ => this,
             };
-            cbem::fsutil::write_atomic(&prov_path, prov.to_string().as_bytes())?;
+            cbem_core::fsutil::write_atomic(&prov_path, prov.to_string().as_bytes())?;
             let t = Instant::now();
             let opts = TrainOptions {
                 out: out.clone(),
@@ -539,12 +539,12 @@ fn run(cli: Cli) -> Result<()> {
                 progress: !quiet,
                 stop_at: stop_after,
             };
-            let sum = match cbem::train::train(&rc, &opts) {
+            let sum = match cbem_train::train::train(&rc, &opts) {
                 Ok(s) => s,
                 Err(e) => {
                     // a run that failed before its first checkpoint (an undecodable pair, say)
                     // leaves nothing behind
-                    if created && !out.join(cbem::train::files::LATEST).exists() {
+                    if created && !out.join(cbem_train::train::files::LATEST).exists() {
                         let _ = std::fs::remove_dir_all(&out);
                     }
                     return Err(e.into());
@@ -580,9 +580,9 @@ fn run(cli: Cli) -> Result<()> {
             quiet,
         } => {
             format.parse::<Format>()?;
-            let rc = if resume && out.join(cbem::train::files::CONFIG).is_file() {
+            let rc = if resume && out.join(cbem_train::train::files::CONFIG).is_file() {
                 serde_json::from_str(&std::fs::read_to_string(
-                    out.join(cbem::train::files::CONFIG),
+                    out.join(cbem_train::train::files::CONFIG),
                 )?)?
             } else {
                 let mut ft = FinetuneConfig::default();
@@ -607,9 +607,9 @@ fn run(cli: Cli) -> Result<()> {
                 FinetuneRunConfig::new(&core, &cbem_run, &data, &format, ft)?
             };
             let t = Instant::now();
-            let s = cbem::finetune::finetune(
+            let s = cbem_train::finetune::finetune(
                 &rc,
-                &cbem::finetune::FinetuneOptions {
+                &cbem_train::finetune::FinetuneOptions {
                     out: out.clone(),
                     resume,
                     progress: !quiet,
@@ -628,7 +628,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Export { run, out, name } => {
             let rc = RunConfig::load(&run)?;
             let name = name.unwrap_or(rc.model.preset.clone());
-            let m = cbem::exporter::export_run(&run, &out, &name)?;
+            let m = cbem_train::exporter::export_run(&run, &out, &name)?;
             println!(
                 "exported {} to {} (core.onnx sha256 {})",
                 m.name,
@@ -651,7 +651,7 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             stop_after,
         } => {
-            let cfg_path = out.join(cbem::train::files::CONFIG);
+            let cfg_path = out.join(cbem_train::train::files::CONFIG);
             let mut rc: CbemRunConfig = if resume && cfg_path.is_file() {
                 serde_json::from_str(&std::fs::read_to_string(&cfg_path)?)
                     .with_context(|| format!("{}", cfg_path.display()))?
@@ -685,12 +685,12 @@ fn run(cli: Cli) -> Result<()> {
             }
             rc.format.parse::<Format>()?;
             let t = Instant::now();
-            let opts = cbem::cbem::CbemTrainOptions {
+            let opts = cbem_train::cbem::CbemTrainOptions {
                 out: out.clone(),
                 resume,
                 stop_at: stop_after,
             };
-            let sum = cbem::cbem::train_cbem(&rc, &opts)?;
+            let sum = cbem_train::cbem::train_cbem(&rc, &opts)?;
             println!(
                 "{}: {}/{} steps in {:.1}s, recent loss {:.4}; weights {}",
                 if sum.finished {
@@ -712,11 +712,11 @@ fn run(cli: Cli) -> Result<()> {
             format,
             json,
         } => {
-            let (rc, _, model) = cbem::cbem::load_cbem_run(&run)?;
+            let (rc, _, model) = cbem_train::cbem::load_cbem_run(&run)?;
             let core_run = core.unwrap_or(rc.core.clone());
-            let (_, _, core_model) = cbem::train::load_run(&core_run)?;
-            let samples = cbem::cbem::load_labelled(&data, format.parse()?)?;
-            let ev = cbem::cbem::evaluate(&core_model, &model, &samples)?;
+            let (_, _, core_model) = cbem_train::train::load_run(&core_run)?;
+            let samples = cbem_train::cbem::load_labelled(&data, format.parse()?)?;
+            let ev = cbem_train::cbem::evaluate(&core_model, &model, &samples)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&ev)?);
             } else {
@@ -732,7 +732,7 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Cmd::ExportCbem { run, core_model } => {
-            let m = cbem::cbem::export_cbem(&run, &core_model)?;
+            let m = cbem_train::cbem::export_cbem(&run, &core_model)?;
             let e = m.cbem.as_ref().expect("set by export_cbem");
             println!(
                 "added {} to {} (sha256 {})",
@@ -749,7 +749,7 @@ fn run(cli: Cli) -> Result<()> {
             infer,
             layers,
         } => {
-            let backend = if cbem::ops::candle_convs() {
+            let backend = if cbem_nn::ops::candle_convs() {
                 "candle built-in (CBEM_CONV=candle)"
             } else {
                 "cbem-kernels"
@@ -759,7 +759,7 @@ fn run(cli: Cli) -> Result<()> {
                 candle_core::utils::get_num_threads()
             );
             for p in presets.split(',') {
-                let t = cbem::bench::train_step(p, crop, batch, iters)?;
+                let t = cbem_train::bench::train_step(p, crop, batch, iters)?;
                 println!(
                     "train step {p:>6} crop {crop} batch {batch}: step {:.3}s (forward {:.3}s, backward {:.3}s, adam {:.3}s) medians of {iters}",
                     t.step, t.forward, t.backward, t.optim
@@ -767,7 +767,7 @@ fn run(cli: Cli) -> Result<()> {
                 if layers {
                     println!("| layer | input | weight | stride | GFLOP | fwd ms | fwd+bwd ms | candle fwd ms | candle fwd+bwd ms | fwd+bwd speed-up |");
                     println!("|---|---|---|---|---|---|---|---|---|---|");
-                    for r in cbem::bench::layer_table(p, crop, batch, iters)? {
+                    for r in cbem_train::bench::layer_table(p, crop, batch, iters)? {
                         println!(
                             "| {} | {:?} | {:?} | {} | {:.3} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1}x |",
                             r.layer, r.input, r.weight, r.stride, r.gflop, r.fwd_ms, r.fwd_bwd_ms,
@@ -781,7 +781,7 @@ fn run(cli: Cli) -> Result<()> {
                             .trim()
                             .parse()
                             .with_context(|| format!("bad side {s:?}"))?;
-                        let (secs, rss) = cbem::bench::inference(p, side, iters.min(3))?;
+                        let (secs, rss) = cbem_train::bench::inference(p, side, iters.min(3))?;
                         println!("candle inference {p:>6} {side}x{side}: {secs:.3}s, peak RSS so far {:.0} MiB", rss.unwrap_or(f64::NAN));
                     }
                 }

@@ -1,0 +1,4 @@
+//! Streaming raster I/O for scenes of any size.
+
+pub mod stream;
+pub mod tiffout;
