@@ -13,13 +13,13 @@ use std::path::{Path, PathBuf};
 pub const PROJECT_ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
 
 /// Names of the core graph's inputs, in the order the contract defines them.
-pub const INPUTS: [&str; 2] = ["left", "right"];
+pub use cbem_core::contract::CORE_INPUTS as INPUTS;
 /// Names of the core graph's outputs.
-pub const OUTPUTS: [&str; 2] = ["disparity", "sigma"];
+pub use cbem_core::contract::CORE_OUTPUTS as OUTPUTS;
 /// Names of the core graph's optional standardisation inputs, f32 [1, 3] = (mean, std, w) for the
 /// left and the right view. Graphs exported since their introduction hold them as overridable
 /// initializers defaulting to (0, 1, 0) (per-image statistics); older graphs lack them.
-pub const STATS_INPUTS: [&str; 2] = ["left_stats", "right_stats"];
+pub use cbem_core::contract::STATS_INPUTS;
 
 /// Whole-view intensity statistics that replace a view's own in the graph's standardisation.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -66,9 +66,9 @@ pub struct Engine {
 
 /// Inputs of a model's CBEM graph (`model.json`'s `cbem` entry): the two views as the core sees
 /// them and the core's two outputs.
-pub const CBEM_INPUTS: [&str; 4] = ["left", "right", "disparity", "sigma"];
+pub use cbem_core::contract::CBEM_INPUTS;
 /// The CBEM graph's output: the probability that a pixel's disparity is off by more than 1 px.
-pub const CBEM_OUTPUT: &str = "score";
+pub use cbem_core::contract::CBEM_OUTPUT;
 
 /// One onnxruntime session with the runner's settings: full graph optimisation, `threads`
 /// intra-op threads, one inter-op thread.

@@ -27,7 +27,7 @@ use std::time::Instant;
 pub const INVALID: f32 = cbem_core::data::raster::INVALID_DISP;
 
 /// The GDAL_NODATA value of every float output, as GDAL writes it.
-pub const NODATA: &str = "-999";
+pub const NODATA: &str = cbem_core::contract::NODATA_TEXT;
 
 /// Default interior tile side. 512 keeps a tile's graph run within a few hundred MB for the tiny
 /// and default models while the margin overhead stays moderate.

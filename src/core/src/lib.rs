@@ -1,6 +1,7 @@
 //! cbem-stereo's candle-free core: the data layer, TIFF / PNG / PFM I/O, the synthetic generator,
 //! metrics and the model manifest, shared by training and the onnxruntime runner.
 
+pub mod contract;
 pub mod data;
 pub mod error;
 pub mod fsutil;

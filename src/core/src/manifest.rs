@@ -8,7 +8,7 @@ use sha2::{Digest, Sha256};
 use std::path::Path;
 
 /// Name of the manifest file inside a model folder.
-pub const MANIFEST_FILE: &str = "model.json";
+pub const MANIFEST_FILE: &str = crate::contract::files::MANIFEST;
 /// The manifest format version this code writes and reads.
 pub const FORMAT_VERSION: u32 = 1;
 

@@ -4,7 +4,7 @@
 use serde::Serialize;
 
 /// The ground-truth invalid marker (US3D).
-const INVALID: f32 = -999.0;
+const INVALID: f32 = crate::contract::INVALID_DISP;
 
 /// Median of a list (of timings, typically); NaN for an empty one. Candle-free, so the runner's
 /// benchmarks share it with training's.

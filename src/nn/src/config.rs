@@ -86,7 +86,7 @@ impl ModelConfig {
     /// Downsampling factor of stage 1 (the coarse cost volume).
     pub const STAGE1_SCALE: usize = 8;
     /// H and W are padded internally to a multiple of this.
-    pub const SIZE_MULTIPLE: usize = 32;
+    pub const SIZE_MULTIPLE: usize = cbem_core::contract::CORE_SIZE_MULTIPLE;
     /// Negative slope of the LeakyReLU activations.
     pub const LEAKY: f32 = 0.1;
 

@@ -12,7 +12,7 @@ use cbem_export::{Attr, Dim, GraphBuilder};
 
 /// Names of the core graph's optional standardisation inputs ([1, 3] = mean, std, w) for the
 /// left and the right view; see [`CoreModel::to_onnx`].
-pub const STATS_INPUTS: [&str; 2] = ["left_stats", "right_stats"];
+pub use cbem_core::contract::STATS_INPUTS;
 
 /// Shared feature extractor (a small UNet): encoder to 1/16, decoder back to 1/8, and for the
 /// cascade on to 1/4 and 1/2, with group-correlation and concatenation heads at each stage's
@@ -604,8 +604,9 @@ impl CoreModel {
     pub fn to_onnx(&self) -> cbem_export::Result<cbem_export::candle_onnx::onnx::ModelProto> {
         let mut g = GraphBuilder::new("cbem-core");
         let dims: Vec<Dim> = vec!["N".into(), 1.into(), "H".into(), "W".into()];
-        let left = g.input("left", &dims);
-        let right = g.input("right", &dims);
+        let [left_name, right_name] = cbem_core::contract::CORE_INPUTS;
+        let left = g.input(left_name, &dims);
+        let right = g.input(right_name, &dims);
         let no_stats = Tensor::new(&[[0f32, 1., 0.]], &Device::Cpu)?;
         let stats_dims: Vec<Dim> = vec![1.into(), 3.into()];
         let left_stats = g.input_with_default(STATS_INPUTS[0], &stats_dims, &no_stats)?;
@@ -670,8 +671,9 @@ impl CoreModel {
         let su = g.mul_scalar(&su, f as f32);
         let sig = ops::emit_crop_like(&mut g, &su, &left);
         g.pop_scope();
-        g.output(&disp, "disparity", &dims);
-        g.output(&sig, "sigma", &dims);
+        let [disp_name, sigma_name] = cbem_core::contract::CORE_OUTPUTS;
+        g.output(&disp, disp_name, &dims);
+        g.output(&sig, sigma_name, &dims);
         Ok(g.finish(env!("CARGO_PKG_VERSION")))
     }
 }

@@ -5,6 +5,7 @@
 //! are built from ops that do have a backward.
 
 use candle_core::{DType, Result, Tensor, D};
+use cbem_core::contract::STD_EPS;
 use cbem_export::{Attr, GraphBuilder};
 
 /// Which convolution implementation the model uses: the project's kernels (default) or candle's
@@ -94,7 +95,7 @@ pub fn standardize(x: &Tensor) -> Result<Tensor> {
     let mean = x.mean_keepdim(D::Minus1)?.mean_keepdim(D::Minus2)?;
     let xc = x.broadcast_sub(&mean)?;
     let var = xc.sqr()?.mean_keepdim(D::Minus1)?.mean_keepdim(D::Minus2)?;
-    xc.broadcast_div(&(var.sqrt()? + 1e-3)?)
+    xc.broadcast_div(&(var.sqrt()? + STD_EPS)?)
 }
 
 /// [`standardize`] with an optional override of the statistics: `Some((mean, std))` gives
@@ -111,7 +112,7 @@ pub fn standardize_with(x: &Tensor, stats: Option<(f32, f32)>) -> Result<Tensor>
     };
     // std + 1e-3 rounded in f32 as the graph's Add does it, for parity with onnxruntime.
     x.broadcast_sub(&one(mean)?)?
-        .broadcast_div(&one(std + 1e-3)?)
+        .broadcast_div(&one(std + STD_EPS as f32)?)
 }
 
 /// ONNX emission of [`standardize`].
@@ -121,7 +122,7 @@ pub fn emit_standardize(g: &mut GraphBuilder, x: &str) -> String {
     let sq = g.mul(&xc, &xc);
     let var = g.reduce_mean(&sq, &[2, 3]);
     let sd = g.node("Sqrt", &[&var], vec![]);
-    let sd = g.add_scalar(&sd, 1e-3);
+    let sd = g.add_scalar(&sd, STD_EPS as f32);
     g.div(&xc, &sd)
 }
 
@@ -155,7 +156,7 @@ pub fn emit_standardize_with(g: &mut GraphBuilder, x: &str, stats: &str) -> Stri
     let mean_used = blend(g, &mean, &mean_img);
     let std_used = blend(g, &std, &std_img);
     let xc = g.sub(x, &mean_used);
-    let sd = g.add_scalar(&std_used, 1e-3);
+    let sd = g.add_scalar(&std_used, STD_EPS as f32);
     g.div(&xc, &sd)
 }
 

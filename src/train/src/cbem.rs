@@ -37,17 +37,17 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Name of the CBEM graph inside a model folder.
-pub const CBEM_ONNX: &str = "cbem.onnx";
+pub const CBEM_ONNX: &str = cbem_core::contract::files::CBEM_ONNX;
 /// Final CBEM weights inside a CBEM run folder.
-pub const CBEM_WEIGHTS: &str = "cbem.safetensors";
+pub const CBEM_WEIGHTS: &str = cbem_core::contract::files::CBEM_WEIGHTS;
 /// Names of the CBEM graph's inputs, in order.
-pub const INPUTS: [&str; 4] = ["left", "right", "disparity", "sigma"];
+pub const INPUTS: [&str; 4] = cbem_core::contract::CBEM_INPUTS;
 /// Name of the CBEM graph's output.
-pub const OUTPUT: &str = "score";
+pub const OUTPUT: &str = cbem_core::contract::CBEM_OUTPUT;
 
 /// H and W are padded to a multiple of this inside the network: the encoders halve the size and
 /// each hourglass halves it twice more, and the way back up must land on the same sizes.
-const SIZE_MULTIPLE: usize = 8;
+const SIZE_MULTIPLE: usize = cbem_core::contract::CBEM_SIZE_MULTIPLE;
 
 /// Architecture of CBEM.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -3,16 +3,12 @@
 
 use crate::error::{Error, Result};
 use crate::train::{files, load_run, named_vars, read_json, save_tensors, Latest};
-use cbem_core::fsutil;
 use cbem_core::manifest::{sha256_file, DispRange, FileEntry, Manifest, FORMAT_VERSION};
+use cbem_core::{contract, fsutil};
 use std::collections::HashMap;
 use std::path::Path;
 
-/// How the runner must prepare each view; the network standardises per image itself.
-pub const INPUT_DESCRIPTION: &str = "one intensity band in [0,1]: mean of the first three bands \
-(or the single band) divided by the bit depth's full scale; per-image standardisation happens \
-inside the graph (optional inputs `left_stats`/`right_stats` = [[mean, std, 1]] replace the image's own \
-(mean, std) with whole-scene values, for tiling)";
+pub use cbem_core::contract::INPUT_DESCRIPTION;
 
 /// Exports the run at `run` into the model folder `out` (created if needed).
 pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {
@@ -21,9 +17,9 @@ pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {
     let proto = model
         .to_onnx()
         .map_err(|e| Error::Invalid(format!("ONNX export: {e}")))?;
-    let core = out.join("core.onnx");
+    let core = out.join(contract::files::CORE_ONNX);
     fsutil::write_atomic(&core, &cbem_export::encode(&proto))?;
-    let weights = out.join("core.safetensors");
+    let weights = out.join(contract::files::CORE_WEIGHTS);
     let tensors: HashMap<_, _> = named_vars(&vm)
         .into_iter()
         .map(|(k, v)| (k, v.as_tensor().clone()))
@@ -50,12 +46,12 @@ pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {
         format_version: FORMAT_VERSION,
         name: name.to_string(),
         core: FileEntry {
-            file: "core.onnx".into(),
+            file: contract::files::CORE_ONNX.into(),
             sha256: sha256_file(&core)?,
         },
         cbem: None,
         weights: Some(FileEntry {
-            file: "core.safetensors".into(),
+            file: contract::files::CORE_WEIGHTS.into(),
             sha256: sha256_file(&weights)?,
         }),
         input: INPUT_DESCRIPTION.into(),

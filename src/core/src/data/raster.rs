@@ -13,7 +13,7 @@ use tiff::tags::Tag;
 use tiff::TiffError;
 
 /// The ground-truth invalid marker (US3D), also written as the GDAL no-data value.
-pub const INVALID_DISP: f32 = -999.0;
+pub use crate::contract::INVALID_DISP;
 
 /// Largest decoded image the readers accept, in bytes: far above a 1024x1024 tile, large enough
 /// for whole scenes, small enough that a corrupt header cannot make us allocate without bound.
@@ -162,12 +162,8 @@ impl Raster {
                 self.bands
             )));
         }
-        let used = self.bands.min(3);
-        let scale = match self.bit_depth {
-            8 => 255.0,
-            16 => 65535.0,
-            _ => 1.0,
-        };
+        let used = self.bands.min(crate::contract::INTENSITY_BANDS);
+        let scale = crate::contract::full_scale(self.bit_depth);
         let inv = 1.0 / (scale * used as f32);
         let mut out = Vec::with_capacity(n);
         let mut bad = 0usize;
@@ -680,7 +676,8 @@ pub fn write_disparity_tiff(path: &Path, plane: &Plane, geo: Option<&GeoTags>) -
         plane.height,
         &plane.data,
         |img| {
-            img.encoder().write_tag(Tag::GdalNodata, "-999")?;
+            img.encoder()
+                .write_tag(Tag::GdalNodata, crate::contract::NODATA_TEXT)?;
             if let Some(g) = geo {
                 geo_tags_into(img, g)?;
             }
