@@ -54,6 +54,19 @@ pub const INPUT_DESCRIPTION: &str = "one intensity band in [0,1]: mean of the fi
 inside the graph (optional inputs `left_stats`/`right_stats` = [[mean, std, 1]] replace the image's own \
 (mean, std) with whole-scene values, for tiling)";
 
+/// Replaces non-finite values with [`INVALID_DISP`], so that tools that only know -999 never see
+/// NaN; returns how many were replaced.
+pub fn sanitize(values: &mut [f32]) -> usize {
+    let mut n = 0;
+    for v in values {
+        if !v.is_finite() {
+            *v = INVALID_DISP;
+            n += 1;
+        }
+    }
+    n
+}
+
 /// File names inside a model folder.
 pub mod files {
     /// The core graph.

@@ -8,5 +8,7 @@ pub mod fsutil;
 pub mod io;
 pub mod manifest;
 pub mod metrics;
+pub mod progress;
+pub mod sys;
 
 pub use error::{Error, Result};
