@@ -7,7 +7,8 @@ use cbem_core::metrics::median;
 use cbem_nn::config::ModelConfig;
 use cbem_runner::model::Engine;
 use cbem_tests::textured_pair;
-use cbem_train::train::{build_model, plane_tensor};
+use cbem_train::batch::plane_tensor;
+use cbem_train::core_training::build_model;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -18,7 +19,7 @@ fn main() -> anyhow::Result<()> {
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/tiny"));
     let manifest = cbem_core::manifest::Manifest::load(&dir)?;
-    let rc: cbem_train::train::RunConfig = serde_json::from_value(manifest.config.clone())?;
+    let rc: cbem_train::core_training::RunConfig = serde_json::from_value(manifest.config.clone())?;
     let mc: ModelConfig = rc.model;
     let (mut vm, model) = build_model(&mc)?;
     let weights = manifest

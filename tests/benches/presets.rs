@@ -12,8 +12,9 @@ use candle_core::Device;
 use cbem_core::metrics::median;
 use cbem_runner::model::Engine;
 use cbem_tests::{textured_pair, write_untrained_run};
+use cbem_train::batch::plane_tensor;
 use cbem_train::bench::train_step;
-use cbem_train::train::{load_run, plane_tensor};
+use cbem_train::core_training::load_run;
 use std::process::Command;
 use std::time::Instant;
 
@@ -59,7 +60,7 @@ fn child(kind: &str, preset: &str, side: usize, iters: usize) -> anyhow::Result<
                 }
             } else {
                 let dir = tmp.path().join("model");
-                cbem_train::exporter::export_run(&run, &dir, preset)?;
+                cbem_train::export::export_run(&run, &dir, preset)?;
                 let mut engine = Engine::load(cbem_tests::ort_env(), &dir, 2)?;
                 for i in 0..=iters {
                     let t = Instant::now();

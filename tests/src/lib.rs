@@ -1,8 +1,11 @@
 //! Shared helpers of the cross-crate tests: deterministic inputs and an exported tiny model.
 
 use cbem_core::data::raster::Plane;
-use cbem_nn::config::{ModelConfig, TrainConfig};
-use cbem_train::train::{build_model, files, named_vars, save_tensors, seeded_init, RunConfig};
+use cbem_nn::config::ModelConfig;
+use cbem_nn::init::{named_vars, seeded_init};
+use cbem_train::config::TrainConfig;
+use cbem_train::core_training::{build_model, RunConfig};
+use cbem_train::run::{files, save_tensors};
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -33,7 +36,7 @@ pub fn textured_pair(w: usize, h: usize, shift: f32) -> (Plane, Plane) {
 }
 
 /// Writes a run folder holding a seeded, untrained model of `preset` (config + final weights), as
-/// `cbem train` would, so that `cbem_train::exporter::export_run` can export it.
+/// `cbem train` would, so that `cbem_train::export::export_run` can export it.
 pub fn write_untrained_run(run: &Path, preset: &str, seed: u64) -> anyhow::Result<()> {
     std::fs::create_dir_all(run)?;
     let rc = RunConfig {

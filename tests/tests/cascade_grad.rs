@@ -3,9 +3,14 @@
 //! single-stage preset's loss is untouched by the cascade's loss code.
 
 use candle_core::{Device, Tensor};
-use cbem_nn::config::{ModelConfig, TrainConfig};
+use candle_nn::Optimizer;
+use cbem_nn::config::ModelConfig;
+use cbem_nn::init::{named_vars, seeded_init};
 use cbem_tests::textured_pair;
-use cbem_train::train::{build_model, forward_loss, named_vars, plane_tensor, seeded_init, Adam};
+use cbem_train::batch::plane_tensor;
+use cbem_train::config::TrainConfig;
+use cbem_train::core_training::{build_model, forward_loss};
+use cbem_train::optim::{Adam, AdamConfig};
 
 fn pair(w: usize, h: usize, shift: f32) -> (Tensor, Tensor) {
     let dev = Device::Cpu;
@@ -36,11 +41,15 @@ fn range_scalars_get_gradients_and_move() {
         eprintln!("d loss / d {n} = {g:.3e}");
         assert!(g.is_finite() && g.abs() > 1e-7, "{n}: gradient {g}");
     }
-    let mut adam = Adam::new(named_vars(&vm)).unwrap();
+    let cfg = AdamConfig {
+        lr: 1e-2,
+        ..AdamConfig::default()
+    };
+    let mut adam = Adam::named(named_vars(&vm), cfg).unwrap();
     for step in 0..3 {
         let (l, r) = pair(64, 64, 2.0 + step as f32);
         let (_, parts) = forward_loss(&model, &l, &r, &tc.loss).unwrap();
-        adam.step(&parts.total.backward().unwrap(), 1e-2).unwrap();
+        adam.backward_step(&parts.total).unwrap();
     }
     for (n, v) in &vars {
         let x = v.as_tensor().to_vec1::<f32>().unwrap()[0];

@@ -12,12 +12,14 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cbem_export::{Dim, GraphBuilder};
 use cbem_nn::config::{ModelConfig, RefineConfig};
+use cbem_nn::init::seeded_init;
+use cbem_nn::layers::{hourglass3d, Emit};
 use cbem_nn::model::RefineAggregation;
-use cbem_nn::nn::{hourglass3d, Emit};
 use cbem_nn::ops;
 use cbem_runner::model::Engine;
 use cbem_tests::{abs_diff, run_onnx, textured_pair, write_untrained_run};
-use cbem_train::train::{load_run, plane_tensor, seeded_init, tensor_plane};
+use cbem_train::batch::{plane_tensor, tensor_plane};
+use cbem_train::core_training::load_run;
 
 const LAYER_TOL: f32 = 1e-5;
 const CASCADE_TOL: f32 = 1e-4;
@@ -147,7 +149,7 @@ fn exported_cascade_matches_candle_on_two_sizes() {
     let run = tmp.path().join("run");
     let out = tmp.path().join("model");
     write_untrained_run(&run, "tiny3", 12).unwrap();
-    cbem_train::exporter::export_run(&run, &out, "tiny3").unwrap();
+    cbem_train::export::export_run(&run, &out, "tiny3").unwrap();
     let (rc, _, model) = load_run(&run).unwrap();
     assert_eq!(rc.model, ModelConfig::preset("tiny3").unwrap());
     let env = cbem_tests::ort_env();
@@ -181,8 +183,9 @@ fn exported_cascade_matches_candle_on_two_sizes() {
 /// the cascade tolerance, and the refinement must move the disparity (else the test is vacuous).
 #[test]
 fn exported_cascade_with_full_refinement_matches_candle() {
-    use cbem_nn::config::TrainConfig;
-    use cbem_train::train::{build_model, named_vars, RunConfig};
+    use cbem_nn::init::named_vars;
+    use cbem_train::config::TrainConfig;
+    use cbem_train::core_training::{build_model, RunConfig};
     let tmp = tempfile::tempdir().unwrap();
     let run = tmp.path().join("run");
     let out = tmp.path().join("model");
@@ -210,7 +213,7 @@ fn exported_cascade_with_full_refinement_matches_candle() {
     head.set(&(Tensor::randn(0f32, 1., head.shape(), &Device::Cpu).unwrap() * 0.05).unwrap())
         .unwrap();
     cbem_tests::write_run(&run, &rc, &vm).unwrap();
-    cbem_train::exporter::export_run(&run, &out, "tiny3-full").unwrap();
+    cbem_train::export::export_run(&run, &out, "tiny3-full").unwrap();
     let (_, _, model) = load_run(&run).unwrap();
     let env = cbem_tests::ort_env();
     let mut engine = Engine::load(env, &out, 2).unwrap();

@@ -12,10 +12,13 @@
 //! of 8.
 
 use candle_core::{Device, Tensor};
+use cbem_core::contract::CBEM_INPUTS as INPUTS;
+use cbem_core::contract::CBEM_OUTPUT as OUTPUT;
 use cbem_export::{Dim, GraphBuilder};
+use cbem_nn::cbem::{build_cbem, CbemConfig, CbemModel};
+use cbem_nn::init::seeded_init;
 use cbem_tests::{abs_diff, run_onnx, textured_pair};
-use cbem_train::cbem::{build_cbem, CbemConfig, CbemModel, INPUTS, OUTPUT};
-use cbem_train::train::{plane_tensor, seeded_init};
+use cbem_train::batch::plane_tensor;
 use std::collections::HashMap;
 
 const TOL: f32 = 1e-5;

@@ -3,13 +3,18 @@
 //! core stays untouched and still loads in the runner, and refuses a folder of another core.
 
 use candle_core::Device;
+use cbem_core::contract::files::{CBEM_ONNX, CBEM_WEIGHTS};
+use cbem_core::contract::CBEM_INPUTS as INPUTS;
+use cbem_core::contract::CBEM_OUTPUT as OUTPUT;
 use cbem_core::manifest::{sha256_file, Manifest};
+use cbem_nn::cbem::CbemConfig;
 use cbem_tests::{abs_diff, run_onnx, textured_pair, write_untrained_run};
-use cbem_train::cbem::{
-    export_cbem, load_cbem_run, train_cbem, CbemConfig, CbemRunConfig, CbemTrainConfig,
-    CbemTrainOptions, CBEM_ONNX, CBEM_WEIGHTS, INPUTS, OUTPUT,
+use cbem_train::batch::plane_tensor;
+use cbem_train::cbem_training::{
+    load_cbem_run, train_cbem, CbemRunConfig, CbemTrainConfig, CbemTrainOptions,
 };
-use cbem_train::train::{load_run, plane_tensor};
+use cbem_train::core_training::load_run;
+use cbem_train::export::export_cbem;
 use std::path::Path;
 
 fn run_config(core: &Path, labelled: &Path) -> CbemRunConfig {
@@ -42,7 +47,7 @@ fn cbem_trains_resumes_exports_and_matches_its_graph() {
     let t = tmp.path();
     let (core, model_dir) = (t.join("core"), t.join("model"));
     write_untrained_run(&core, "tiny", 7).unwrap();
-    cbem_train::exporter::export_run(&core, &model_dir, "tiny").unwrap();
+    cbem_train::export::export_run(&core, &model_dir, "tiny").unwrap();
     let core_sha = Manifest::load(&model_dir).unwrap().core.sha256;
     let labelled = t.join("labelled");
     let mut synth = cbem_core::data::synth::domain("city-b").unwrap();
@@ -129,7 +134,7 @@ fn cbem_trains_resumes_exports_and_matches_its_graph() {
     // a model folder of another core is refused, and left as it was
     let (other, other_dir) = (t.join("other"), t.join("other_model"));
     write_untrained_run(&other, "tiny", 8).unwrap();
-    cbem_train::exporter::export_run(&other, &other_dir, "tiny").unwrap();
+    cbem_train::export::export_run(&other, &other_dir, "tiny").unwrap();
     let err = export_cbem(&a, &other_dir).unwrap_err().to_string();
     assert!(err.contains("differ"), "{err}");
     assert!(!other_dir.join(CBEM_ONNX).exists());

@@ -10,7 +10,8 @@ use candle_core::Device;
 use cbem_nn::model::CoreModel;
 use cbem_runner::model::{Engine, ViewStats};
 use cbem_tests::{abs_diff, textured_pair, write_untrained_run};
-use cbem_train::train::{load_run, plane_tensor, tensor_plane};
+use cbem_train::batch::{plane_tensor, tensor_plane};
+use cbem_train::core_training::load_run;
 
 const DISP_TOL: f32 = 1e-4;
 
@@ -52,7 +53,7 @@ fn exported_core_matches_candle_on_two_sizes() {
     let run = tmp.path().join("run");
     let out = tmp.path().join("model");
     write_untrained_run(&run, "tiny", 11).unwrap();
-    cbem_train::exporter::export_run(&run, &out, "tiny").unwrap();
+    cbem_train::export::export_run(&run, &out, "tiny").unwrap();
     let (_, _, model) = load_run(&run).unwrap();
     let env = cbem_tests::ort_env();
     let mut engine = Engine::load(env, &out, 2).unwrap();
@@ -76,7 +77,7 @@ fn exported_core_matches_candle_with_given_stats_and_defaults_to_per_image() {
     let run = tmp.path().join("run");
     let out = tmp.path().join("model");
     write_untrained_run(&run, "tiny", 12).unwrap();
-    cbem_train::exporter::export_run(&run, &out, "tiny").unwrap();
+    cbem_train::export::export_run(&run, &out, "tiny").unwrap();
     let (_, _, model) = load_run(&run).unwrap();
     let mut engine = Engine::load(cbem_tests::ort_env(), &out, 2).unwrap();
     assert!(engine.has_stats(), "an exported graph has the stats inputs");

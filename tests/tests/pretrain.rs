@@ -6,8 +6,10 @@ use cbem_core::data::dataset::{list_pairs, load_sample, Format};
 use cbem_core::data::raster::{write_pfm, write_raster_png};
 use cbem_core::data::synth::{domain, generate_pair};
 use cbem_core::metrics::DispStats;
-use cbem_nn::config::{ModelConfig, TrainConfig};
-use cbem_train::train::{load_run, plane_tensor, tensor_plane, train, RunConfig, TrainOptions};
+use cbem_nn::config::ModelConfig;
+use cbem_train::batch::{plane_tensor, tensor_plane};
+use cbem_train::config::TrainConfig;
+use cbem_train::core_training::{load_run, train, RunConfig, TrainOptions};
 use std::path::Path;
 
 /// Two synthetic pairs written as SceneFlow writes its frames.

@@ -4,12 +4,14 @@
 
 use cbem_core::data::synth::{domain, write_us3d};
 use cbem_core::manifest::Manifest;
-use cbem_nn::config::{ModelConfig, TrainConfig};
+use cbem_nn::cbem::CbemConfig;
+use cbem_nn::config::ModelConfig;
 use cbem_tests::weights;
-use cbem_train::cbem::{CbemConfig, CbemRunConfig, CbemTrainConfig};
+use cbem_train::cbem_training::{CbemRunConfig, CbemTrainConfig};
+use cbem_train::config::TrainConfig;
+use cbem_train::core_training::RunConfig;
 use cbem_train::finetune::{finetune, FinetuneConfig, FinetuneOptions, FinetuneRunConfig};
 use cbem_train::routine::{run, Routine, Stage};
-use cbem_train::train::RunConfig;
 use std::path::Path;
 
 fn data(dir: &Path, dom: &str, seed: u64, pairs: usize) {

@@ -3,9 +3,10 @@
 //! trained weights export and load in the runner.
 
 use cbem_core::data::synth::{domain, write_us3d};
-use cbem_nn::config::{ModelConfig, TrainConfig};
+use cbem_nn::config::ModelConfig;
 use cbem_tests::weights;
-use cbem_train::train::{train, RunConfig, TrainOptions};
+use cbem_train::config::TrainConfig;
+use cbem_train::core_training::{train, RunConfig, TrainOptions};
 use std::path::Path;
 
 fn run_config(data: &Path) -> RunConfig {
@@ -97,6 +98,6 @@ fn stopped_and_resumed_run_equals_uninterrupted_run() {
 
     // the trained run exports to a model folder the runner reads
     let model = tmp.path().join("model");
-    let m = cbem_train::exporter::export_run(&b, &model, "tiny").unwrap();
+    let m = cbem_train::export::export_run(&b, &model, "tiny").unwrap();
     m.verify(&model).unwrap();
 }

@@ -1,5 +1,5 @@
 //! Side-by-side timings: cbem-kernels vs candle 0.11.1's built-in path (conv3d = depth taps
-//! stacked into one conv2d, as in SPEC §8). Run with
+//! stacked into one conv2d, as in docs/DESIGN.md §7). Run with
 //! `cargo bench --bench conv [-- FILTER]`; `BENCH_RUNS` sets the number of timed runs.
 //! Our cases run first so that the VmHWM printed after our conv3d fwd+bwd is not inflated by
 //! candle's much larger im2col buffers.

@@ -1,8 +1,11 @@
 //! Typed configurations with named presets. The resolved configuration is saved with every
 //! checkpoint and export, so a run can always be reproduced or resumed from its folder alone.
 
-use cbem_core::error::{Error, Result};
+use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
+
+/// The names [`ModelConfig::preset`] knows, for messages.
+pub const PRESETS: &str = "tiny, tiny3, small, paper, small1 or paper1";
 
 /// Architecture of the core model.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -44,7 +47,7 @@ fn is_one(v: &usize) -> bool {
     *v == 1
 }
 
-/// One refinement stage of the cascade (SPEC §3): a per-pixel range around the previous stage's
+/// One refinement stage of the cascade (docs/DESIGN.md §3): a per-pixel range around the previous stage's
 /// estimate, sampled by float hypotheses and scored by a small 3-D network with hourglasses.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct RefineConfig {
@@ -91,7 +94,7 @@ impl ModelConfig {
     pub const LEAKY: f32 = 0.1;
 
     /// A named preset: `tiny` (stage 1 only: the quick start and CI), `tiny3` (its cascade, for
-    /// tests), `small` (the CPU default) and `paper` (SPEC §3 widths), both three-stage cascades
+    /// tests), `small` (the CPU default) and `paper` (docs/DESIGN.md §3 widths), both three-stage cascades
     /// with refinement stages at 1/4 and 1/2; `small1` / `paper1` are their stage 1 alone.
     pub fn preset(name: &str) -> Result<Self> {
         // `small` and `paper` are the paper's core model: the cascade over the stage-1 preset of
@@ -146,9 +149,11 @@ impl ModelConfig {
                 full_refine: None,
             },
             other => {
-                return Err(Error::Invalid(format!(
-                "unknown preset {other:?} (expected tiny, tiny3, small, paper, small1 or paper1)"
-            )))
+                return Err(Error::UnknownPreset {
+                    family: "model",
+                    name: other.into(),
+                    known: PRESETS,
+                })
             }
         };
         Ok(c)
@@ -168,7 +173,7 @@ impl ModelConfig {
                 RefineConfig::new(12, 32, 16, 8, 16, 1),
                 RefineConfig::new(8, 16, 8, 4, 8, 1),
             ],
-            // SPEC §3: 16 then 12 hypotheses, 40 / 20 groups, 12 / 6 concat, width 32 / 16.
+            // docs/DESIGN.md §3: 16 then 12 hypotheses, 40 / 20 groups, 12 / 6 concat, width 32 / 16.
             _ => vec![
                 RefineConfig::new(16, 160, 40, 12, 32, 2),
                 RefineConfig::new(12, 80, 20, 6, 16, 2),
@@ -192,48 +197,58 @@ impl ModelConfig {
     pub fn validate(&self) -> Result<()> {
         let c8 = self.feat_channels[2];
         if self.groups == 0 || !c8.is_multiple_of(self.groups) {
-            return Err(Error::Invalid(format!(
-                "groups ({}) must divide the 1/8 feature width ({c8})",
-                self.groups
-            )));
+            return Err(Error::Config {
+                field: "groups",
+                reason: format!("{} must divide the 1/8 feature width ({c8})", self.groups),
+            });
         }
         if self.stage1_hypotheses() < 2 || self.dmax % Self::STAGE1_SCALE as f32 != 0.0 {
-            return Err(Error::Invalid(format!(
-                "dmax ({}) must be a positive multiple of {}",
-                self.dmax,
-                Self::STAGE1_SCALE
-            )));
+            return Err(Error::Config {
+                field: "dmax",
+                reason: format!(
+                    "{} must be a positive multiple of {}",
+                    self.dmax,
+                    Self::STAGE1_SCALE
+                ),
+            });
         }
         if self.stages != 1 && self.stages != 3 {
-            return Err(Error::Invalid(format!(
-                "stages ({}) must be 1 or 3",
-                self.stages
-            )));
+            return Err(Error::Config {
+                field: "stages",
+                reason: format!("{} must be 1 or 3", self.stages),
+            });
         }
         if self.refine.len() != self.stages - 1 {
-            return Err(Error::Invalid(format!(
-                "{} stages need {} refinement entries, got {}",
-                self.stages,
-                self.stages - 1,
-                self.refine.len()
-            )));
+            return Err(Error::Config {
+                field: "refine",
+                reason: format!(
+                    "{} stages need {} refinement entries, got {}",
+                    self.stages,
+                    self.stages - 1,
+                    self.refine.len()
+                ),
+            });
         }
         for (i, r) in self.refine.iter().enumerate() {
             if r.groups == 0 || !r.gwc_channels.is_multiple_of(r.groups) || r.hypotheses < 2 {
-                return Err(Error::Invalid(format!(
-                    "refinement stage {}: groups ({}) must divide gwc_channels ({}) and there \
-                     must be at least 2 hypotheses ({})",
-                    i + 2,
-                    r.groups,
-                    r.gwc_channels,
-                    r.hypotheses
-                )));
+                return Err(Error::Config {
+                    field: "refine",
+                    reason: format!(
+                        "stage {}: groups ({}) must divide gwc_channels ({}) and there must be \
+                         at least 2 hypotheses ({})",
+                        i + 2,
+                        r.groups,
+                        r.gwc_channels,
+                        r.hypotheses
+                    ),
+                });
             }
         }
         if self.full_refine == Some(0) {
-            return Err(Error::Invalid(
-                "full_refine must be a positive width (or absent)".into(),
-            ));
+            return Err(Error::Config {
+                field: "full_refine",
+                reason: "must be a positive width (or absent)".into(),
+            });
         }
         Ok(())
     }
@@ -241,214 +256,6 @@ impl ModelConfig {
     /// Downsampling factor of every stage, coarse to fine (8, then 4 and 2 for the cascade).
     pub fn stage_scales(&self) -> Vec<usize> {
         (0..self.stages).map(|i| Self::STAGE1_SCALE >> i).collect()
-    }
-}
-
-/// Weights of the unsupervised loss terms.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct LossConfig {
-    /// SSIM share of the appearance term (monodepth2's 0.85).
-    pub alpha: f32,
-    /// Weight of the appearance term.
-    pub w_ap: f32,
-    /// Weight of the edge-aware smoothness term (on disparity divided by dmax).
-    pub w_sm: f32,
-    /// Edge sensitivity: the smoothness weight is exp(-edge_alpha |grad I|).
-    pub edge_alpha: f32,
-    /// Weight of the 7x7 soft census term (0: off, the single-stage presets' loss).
-    #[serde(default)]
-    pub w_census: f32,
-    /// Mask the photometric terms by forward-backward consistency (costs a second forward pass
-    /// on the flipped, swapped pair).
-    #[serde(default)]
-    pub occlusion: bool,
-    /// Training step from which the occlusion mask applies. Before it the model is so
-    /// inconsistent that the mask keeps ~3 % of the pixels (measured on the untrained small
-    /// cascade at tau 1), which starves the loss; UnFlow-style, the mask starts after a warm-up.
-    #[serde(default)]
-    pub occlusion_from: usize,
-    /// Squared-disparity consistency thresholds per stage, coarse to fine (full-resolution px^2).
-    #[serde(default = "default_tau")]
-    pub occ_tau: Vec<f32>,
-    /// Weight of each stage's loss, coarse to fine (CFNet-style); a single-stage model uses 1.
-    #[serde(default = "default_stage_weights")]
-    pub stage_weights: Vec<f32>,
-    /// Factors of the image pyramid the appearance term is averaged over (1 = full resolution);
-    /// coarse levels keep the loss informative while the disparity is several pixels off.
-    #[serde(default = "default_levels")]
-    pub levels: Vec<usize>,
-    /// Training step from which the appearance term uses full resolution only. Against the
-    /// ground truth of held-out synthetic pairs, the 1/8 level scores the truth worse than a
-    /// blurred estimate (0.068 vs 0.042 on non-occluded pixels, while full resolution scores it
-    /// better, 0.065 vs 0.071), so the pyramid only serves the first steps. Absent: always.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub full_res_from: Option<usize>,
-}
-
-impl LossConfig {
-    /// Extends the per-stage weights and consistency thresholds to `n` outputs, repeating the
-    /// finest stage's value (an added full-resolution output is treated like the finest stage).
-    pub fn cover_outputs(&mut self, n: usize) {
-        for v in [&mut self.stage_weights, &mut self.occ_tau] {
-            if let Some(&last) = v.last() {
-                v.resize(v.len().max(n), last);
-            }
-        }
-    }
-
-    /// The loss that applies at a training step: without the occlusion mask before
-    /// `occlusion_from`.
-    pub fn at_step(&self, step: usize) -> LossConfig {
-        let levels = match self.full_res_from {
-            Some(s) if step >= s => vec![1],
-            _ => self.levels.clone(),
-        };
-        LossConfig {
-            occlusion: self.occlusion && step >= self.occlusion_from,
-            levels,
-            ..self.clone()
-        }
-    }
-}
-
-fn default_tau() -> Vec<f32> {
-    vec![5.0, 2.0, 1.0]
-}
-
-fn default_levels() -> Vec<usize> {
-    vec![1, 2, 4, 8]
-}
-
-fn default_stage_weights() -> Vec<f32> {
-    vec![0.5, 1.0, 2.0]
-}
-
-impl Default for LossConfig {
-    fn default() -> Self {
-        LossConfig {
-            alpha: 0.85,
-            w_ap: 1.0,
-            w_sm: 0.1,
-            edge_alpha: 10.0,
-            w_census: 0.0,
-            occlusion: false,
-            occlusion_from: 0,
-            occ_tau: default_tau(),
-            stage_weights: default_stage_weights(),
-            levels: default_levels(),
-            full_res_from: None,
-        }
-    }
-}
-
-/// Census weight of the cascade presets: on untrained tiny3 the per-pixel census penalty (a
-/// Charbonnier of a soft Hamming sum over 49 taps) measured ~18 against ~0.2 for the appearance
-/// term, so 0.01 puts the two on a par (not tuned further).
-pub const CASCADE_CENSUS_WEIGHT: f32 = 0.01;
-
-/// Smoothness weight of the cascade presets. At 0.1 the term (on disparity / dmax) was ~1e-3 of
-/// the loss; fine-tuning the small cascade 200 steps at 1.0 lowered the validation EPE from 1.233
-/// to 1.193, and the ground truth of held-out pairs is smoother than the estimate (0.0031 vs
-/// 0.0087), so the stronger prior pulls the right way.
-pub const CASCADE_SMOOTH_WEIGHT: f32 = 1.0;
-
-/// How training runs.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct TrainConfig {
-    /// Crop width and height (multiples of 32).
-    pub crop: usize,
-    /// Pairs per step.
-    pub batch: usize,
-    /// Total optimisation steps.
-    pub steps: usize,
-    /// Steps per epoch (validation and checkpoint every epoch).
-    pub steps_per_epoch: usize,
-    /// Peak learning rate of Adam.
-    pub lr: f64,
-    /// Learning-rate warm-up steps (linear), then cosine decay to lr/10.
-    pub warmup: usize,
-    /// Seed of crops, augmentation and initialisation.
-    pub seed: u64,
-    /// Fraction of pairs held out for validation (at least one pair when there are two or more).
-    pub val_fraction: f32,
-    /// Loss weights.
-    pub loss: LossConfig,
-    /// Supervised pretraining instead of the unsupervised loss: smooth L1 of every stage against
-    /// the ground truth (the paper pretrains on SceneFlow; `--format sceneflow`).
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub supervised: bool,
-    /// Start from the weights of this run (e.g. a supervised pretraining) instead of a seeded
-    /// initialisation.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub init_from: Option<std::path::PathBuf>,
-}
-
-impl TrainConfig {
-    /// The training schedule that goes with a model preset. The cascades (`tiny3`, `small`,
-    /// `paper`) add the census term and the occlusion mask to the appearance and smoothness terms.
-    pub fn preset(name: &str) -> Result<Self> {
-        let base = TrainConfig {
-            crop: 128,
-            batch: 4,
-            steps: 600,
-            steps_per_epoch: 100,
-            lr: 2e-3,
-            warmup: 30,
-            seed: 0,
-            val_fraction: 0.1,
-            loss: LossConfig::default(),
-            supervised: false,
-            init_from: None,
-        };
-        // Crop 128 x batch 4 measured 1.94 s per step of the small cascade on 2 cores (`cbem
-        // bench --presets small`), so its 2400 steps take ~80 min: a useful model in one sitting.
-        let small = TrainConfig {
-            steps: 2400,
-            steps_per_epoch: 200,
-            lr: 1e-3,
-            warmup: 50,
-            ..base.clone()
-        };
-        let paper = TrainConfig {
-            crop: 512,
-            batch: 8,
-            steps: 100_000,
-            steps_per_epoch: 2000,
-            lr: 1e-4,
-            ..base.clone()
-        };
-        let mut t = match name {
-            "tiny" | "tiny3" => base,
-            "small" | "small1" => small,
-            "paper" | "paper1" => paper,
-            other => {
-                return Err(Error::Invalid(format!(
-                "unknown preset {other:?} (expected tiny, tiny3, small, paper, small1 or paper1)"
-            )))
-            }
-        };
-        // The cascades train with the paper's full loss: census and the occlusion mask, both
-        // with a warm-up; the appearance pyramid serves the same warm-up only (see
-        // `LossConfig::full_res_from`).
-        if matches!(name, "tiny3" | "small" | "paper") {
-            t.loss.w_census = CASCADE_CENSUS_WEIGHT;
-            t.loss.w_sm = CASCADE_SMOOTH_WEIGHT;
-            t.loss.occlusion = true;
-            t.loss.occlusion_from = t.steps / 4;
-            t.loss.full_res_from = Some(t.steps / 4);
-        }
-        Ok(t)
-    }
-
-    /// Learning rate at a step: linear warm-up, then cosine decay to a tenth of the peak.
-    pub fn lr_at(&self, step: usize) -> f64 {
-        if step < self.warmup {
-            return self.lr * (step + 1) as f64 / self.warmup as f64;
-        }
-        let t =
-            (step - self.warmup) as f64 / (self.steps.saturating_sub(self.warmup).max(1)) as f64;
-        let t = t.min(1.0);
-        self.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * t).cos()))
     }
 }
 
@@ -460,7 +267,6 @@ mod tests {
     fn presets_validate_and_unknown_is_an_error() {
         for p in ["tiny", "small", "paper", "tiny3", "small1", "paper1"] {
             ModelConfig::preset(p).unwrap().validate().unwrap();
-            TrainConfig::preset(p).unwrap();
         }
         assert!(ModelConfig::preset("huge").is_err());
     }
@@ -481,31 +287,6 @@ mod tests {
             serde_json::from_str(&serde_json::to_string(&c3).unwrap()).unwrap();
         assert_eq!(back3, c3);
         assert_eq!(c3.stage_scales(), vec![8, 4, 2]);
-        let old_loss = r#"{"alpha":0.85,"w_ap":1.0,"w_sm":0.1,"edge_alpha":10.0}"#;
-        let l: LossConfig = serde_json::from_str(old_loss).unwrap();
-        assert_eq!(l, LossConfig::default());
-    }
-
-    #[test]
-    fn pyramid_levels_give_way_to_full_resolution_at_full_res_from() {
-        let mut l = LossConfig::default();
-        assert_eq!(l.at_step(1_000_000).levels, vec![1, 2, 4, 8]);
-        l.full_res_from = Some(600);
-        assert_eq!(l.at_step(599).levels, vec![1, 2, 4, 8]);
-        assert_eq!(l.at_step(600).levels, vec![1]);
-        // absent from a configuration written before the switch existed
-        let json = serde_json::to_string(&LossConfig::default()).unwrap();
-        assert!(!json.contains("full_res_from"), "{json}");
-    }
-
-    #[test]
-    fn cover_outputs_repeats_the_finest_stage() {
-        let mut l = LossConfig::default();
-        l.cover_outputs(4);
-        assert_eq!(l.stage_weights, vec![0.5, 1.0, 2.0, 2.0]);
-        assert_eq!(l.occ_tau, vec![5.0, 2.0, 1.0, 1.0]);
-        l.cover_outputs(2);
-        assert_eq!(l.stage_weights.len(), 4);
     }
 
     #[test]
@@ -515,13 +296,5 @@ mod tests {
         assert_eq!(s.len(), 8);
         assert_eq!(s[0], -4);
         assert_eq!(*s.last().unwrap(), 3);
-    }
-
-    #[test]
-    fn lr_schedule_warms_up_and_decays() {
-        let t = TrainConfig::preset("tiny").unwrap();
-        assert!(t.lr_at(0) < t.lr_at(t.warmup));
-        assert!((t.lr_at(t.warmup) - t.lr).abs() < 1e-12);
-        assert!((t.lr_at(t.steps) - t.lr / 10.0).abs() < 1e-9);
     }
 }

@@ -1,21 +1,18 @@
 //! `cbem bench`: timings that guide presets and kernels. Medians over repeated runs, measured in
 //! one process so the figures can be compared side by side.
 
+use crate::config::TrainConfig;
+use crate::core_training::{build_model, forward_loss};
 use crate::error::Result;
-use crate::train::{build_model, named_vars, seeded_init, Adam};
+use crate::optim::{Adam, AdamConfig};
 use candle_core::{Device, Tensor};
-use cbem_nn::config::{ModelConfig, TrainConfig};
+use candle_nn::Optimizer;
+use cbem_nn::config::ModelConfig;
+use cbem_nn::init::{named_vars, seeded_init};
 use std::time::Instant;
 
 pub use cbem_core::metrics::median;
-
-/// Peak resident memory of this process so far, in MiB (VmHWM), if the OS reports it.
-pub fn peak_rss_mib() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
-}
+pub use cbem_core::sys::peak_rss_mib;
 
 /// Timings of one training step of a preset.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -42,18 +39,24 @@ pub fn train_step(preset: &str, crop: usize, batch: usize, iters: usize) -> Resu
     let tc = TrainConfig::preset(preset)?;
     let (vm, model) = build_model(&mc)?;
     seeded_init(&vm, 0)?;
-    let mut adam = Adam::new(named_vars(&vm))?;
+    let mut adam = Adam::named(
+        named_vars(&vm),
+        AdamConfig {
+            lr: 1e-4,
+            ..AdamConfig::default()
+        },
+    )?;
     let dev = Device::Cpu;
     let l = Tensor::rand(0f32, 1., (batch, 1, crop, crop), &dev)?;
     let r = Tensor::rand(0f32, 1., (batch, 1, crop, crop), &dev)?;
     let (mut f, mut b, mut o, mut s) = (vec![], vec![], vec![], vec![]);
     for i in 0..=iters {
         let t0 = Instant::now();
-        let (_, parts) = crate::train::forward_loss(&model, &l, &r, &tc.loss)?;
+        let (_, parts) = forward_loss(&model, &l, &r, &tc.loss)?;
         let t1 = Instant::now();
         let grads = parts.total.backward()?;
         let t2 = Instant::now();
-        adam.step(&grads, 1e-4)?;
+        adam.step(&grads)?;
         let t3 = Instant::now();
         if i > 0 {
             f.push((t1 - t0).as_secs_f64());

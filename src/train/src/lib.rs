@@ -1,13 +1,19 @@
-//! cbem-stereo's training: the three steps of the paper's routine, their run folders and
-//! checkpoints, and export of trained weights to model folders.
+//! cbem-stereo's training (docs/DESIGN.md §6): the three steps of the paper's routine on one
+//! optimizer, one run-folder layout and one training loop, and export of trained weights to the
+//! model folders the runner executes.
 
+pub mod batch;
 pub mod bench;
-pub mod cbem;
+pub mod cbem_training;
+pub mod config;
+pub mod core_training;
 pub mod error;
-pub mod exporter;
+pub mod export;
 pub mod finetune;
+pub mod optim;
 pub mod plot;
 pub mod routine;
-pub mod train;
+pub mod run;
+pub mod trainer;
 
 pub use error::{Error, Result};

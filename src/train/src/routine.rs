@@ -1,13 +1,16 @@
-//! The paper's three-step routine as one command (SPEC §5-6): the core trained without ground
+//! The paper's three-step routine as one command (docs/DESIGN.md §5-6): the core trained without ground
 //! truth, CBEM trained on labelled pairs of another domain with the core frozen, and the core
 //! fine-tuned under CBEM's mask. Each step is a run folder of its own under the routine's folder
 //! (`core/`, `cbem/`, `finetune/`), so every step resumes where it stopped and a finished step is
 //! skipped: running the same command again after a kill continues the routine.
 
-use crate::cbem::{train_cbem, CbemRunConfig, CbemTrainOptions, CBEM_WEIGHTS};
+use crate::cbem_training::{train_cbem, CbemRunConfig, CbemTrainOptions};
+use crate::core_training::{train, RunConfig, TrainOptions};
 use crate::error::{Error, Result};
+use crate::export::{export_cbem, export_run};
 use crate::finetune::{finetune, FinetuneConfig, FinetuneOptions, FinetuneRunConfig};
-use crate::train::{files, read_json, train, RunConfig, TrainOptions};
+use crate::run::{files, read_json};
+use cbem_core::contract::files::CBEM_WEIGHTS;
 use cbem_core::manifest::Manifest;
 use std::path::{Path, PathBuf};
 
@@ -33,30 +36,44 @@ impl Stage {
     }
 }
 
-/// Parses `core,cbem,finetune` (any in-order subset; a later step needs the earlier ones done).
-pub fn parse_stages(s: &str) -> Result<Vec<Stage>> {
-    let mut v = Vec::new();
-    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        let st = match part {
-            "core" => Stage::Core,
-            "cbem" => Stage::Cbem,
-            "finetune" => Stage::Finetune,
-            other => {
-                return Err(Error::Invalid(format!(
-                    "unknown stage {other:?} (expected core, cbem or finetune)"
-                )))
-            }
-        };
-        if v.last().is_some_and(|&l| l >= st) {
-            return Err(Error::Invalid(format!(
-                "stages must be in the order core,cbem,finetune without repeats: {s:?}"
-            )));
+impl std::str::FromStr for Stage {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "core" => Ok(Stage::Core),
+            "cbem" => Ok(Stage::Cbem),
+            "finetune" => Ok(Stage::Finetune),
+            other => Err(Error::UnknownStage { name: other.into() }),
         }
-        v.push(st);
     }
-    if v.is_empty() {
-        return Err(Error::Invalid("no stages given".into()));
+}
+
+/// Checks a list of steps: non-empty, in the order core, cbem, finetune, without repeats (any
+/// in-order subset; a later step needs the earlier ones done).
+pub fn check_stages(stages: &[Stage]) -> Result<()> {
+    if stages.is_empty() {
+        return Err(Error::Stages {
+            reason: "no stages given".into(),
+        });
     }
+    if stages.windows(2).any(|w| w[0] >= w[1]) {
+        return Err(Error::Stages {
+            reason: "they must be in the order core,cbem,finetune without repeats".into(),
+        });
+    }
+    Ok(())
+}
+
+/// Parses `core,cbem,finetune` (see [`check_stages`]).
+pub fn parse_stages(s: &str) -> Result<Vec<Stage>> {
+    let v = s
+        .split(',')
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+        .map(str::parse)
+        .collect::<Result<Vec<Stage>>>()?;
+    check_stages(&v)?;
     Ok(v)
 }
 
@@ -97,14 +114,12 @@ pub fn run(r: &Routine) -> Result<Option<Manifest>> {
     // refuse up front what a later step would refuse after hours of training
     if r.stages.contains(&Stage::Cbem) && r.cbem.is_none() && !cbem_dir.join(CBEM_WEIGHTS).is_file()
     {
-        return Err(Error::Invalid(
-            "the cbem stage needs labelled pairs (--labelled)".into(),
-        ));
+        return Err(Error::NeedsLabelled);
     }
     if r.stages.contains(&Stage::Finetune) && r.core.model.stages < 2 {
-        return Err(Error::Invalid(
-            "the finetune stage needs a cascaded core (preset tiny3, small or paper)".into(),
-        ));
+        return Err(Error::NeedsCascade {
+            what: "the finetune stage",
+        });
     }
     for &st in &r.stages {
         match st {
@@ -129,9 +144,7 @@ pub fn run(r: &Routine) -> Result<Option<Manifest>> {
                     eprintln!("cbem: done ({})", cbem_dir.display());
                     continue;
                 }
-                let mut fresh = r.cbem.clone().ok_or_else(|| {
-                    Error::Invalid("the cbem stage needs labelled pairs (--labelled)".into())
-                })?;
+                let mut fresh = r.cbem.clone().ok_or(Error::NeedsLabelled)?;
                 fresh.core = core_dir.clone();
                 let rc: CbemRunConfig = saved_or(&cbem_dir, fresh)?;
                 need_finished(&core_dir, files::WEIGHTS, "core")?;
@@ -177,21 +190,21 @@ pub fn run(r: &Routine) -> Result<Option<Manifest>> {
     } else {
         &core_dir
     };
-    let mut m = crate::exporter::export_run(core_run, dir, &r.name)?;
+    let mut m = export_run(core_run, dir, &r.name)?;
     if cbem_dir.join(CBEM_WEIGHTS).is_file() {
-        m = crate::cbem::export_cbem(&cbem_dir, dir)?;
+        m = export_cbem(&cbem_dir, dir)?;
     }
     Ok(Some(m))
 }
 
-fn need_finished(dir: &Path, weights: &str, what: &str) -> Result<()> {
+fn need_finished(dir: &Path, weights: &str, step: &'static str) -> Result<()> {
     if dir.join(weights).is_file() {
         Ok(())
     } else {
-        Err(Error::Invalid(format!(
-            "the {what} step has not finished ({} is missing); run it first",
-            dir.join(weights).display()
-        )))
+        Err(Error::NotFinished {
+            step,
+            missing: dir.join(weights),
+        })
     }
 }
 

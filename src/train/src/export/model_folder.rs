@@ -1,10 +1,12 @@
-//! `cbem export`: a trained run folder -> a model folder the runner executes
-//! (`core.onnx`, `core.safetensors`, `model.json` with checksums, config and provenance).
+//! A trained core run folder -> a model folder the runner executes (`core.onnx`,
+//! `core.safetensors`, `model.json` with checksums, config and provenance).
 
+use crate::core_training::load_run;
 use crate::error::{Error, Result};
-use crate::train::{files, load_run, named_vars, read_json, save_tensors, Latest};
+use crate::run::{files, read_json, save_tensors, Latest};
 use cbem_core::manifest::{sha256_file, DispRange, FileEntry, Manifest, FORMAT_VERSION};
 use cbem_core::{contract, fsutil};
+use cbem_nn::init::named_vars;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -14,9 +16,7 @@ pub use cbem_core::contract::INPUT_DESCRIPTION;
 pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {
     let (rc, vm, model) = load_run(run)?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-    let proto = model
-        .to_onnx()
-        .map_err(|e| Error::Invalid(format!("ONNX export: {e}")))?;
+    let proto = model.to_onnx()?;
     let core = out.join(contract::files::CORE_ONNX);
     fsutil::write_atomic(&core, &cbem_export::encode(&proto))?;
     let weights = out.join(contract::files::CORE_WEIGHTS);
@@ -28,7 +28,7 @@ pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {
     let latest: Option<Latest> = std::fs::read_to_string(run.join(files::LATEST))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok());
-    let extra: serde_json::Value = std::fs::read_to_string(run.join("provenance.json"))
+    let extra: serde_json::Value = std::fs::read_to_string(run.join(files::PROVENANCE))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or(serde_json::Value::Null);
@@ -59,7 +59,7 @@ pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {
             min: -rc.model.dmax,
             max: rc.model.dmax,
         },
-        min_size: 32,
+        min_size: contract::CORE_SIZE_MULTIPLE,
         // the run's own config.json: a fine-tuning run's carries its schedule and parent runs
         config: read_json::<serde_json::Value>(&run.join(files::CONFIG))?,
         provenance,

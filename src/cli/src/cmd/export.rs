@@ -1,0 +1,35 @@
+//! `cbem export`: a trained run folder -> a model folder.
+
+use anyhow::Result;
+use cbem_train::core_training::RunConfig;
+use cbem_train::export::export_run;
+use clap::Args;
+use std::path::PathBuf;
+
+/// Arguments of `cbem export`.
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// Run folder written by `cbem train`.
+    #[arg(long)]
+    run: PathBuf,
+    /// Model folder to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Model name recorded in model.json (default: the preset).
+    #[arg(long)]
+    name: Option<String>,
+}
+
+/// Runs `cbem export`.
+pub fn run(a: ExportArgs) -> Result<()> {
+    let rc = RunConfig::load(&a.run)?;
+    let name = a.name.unwrap_or(rc.model.preset.clone());
+    let m = export_run(&a.run, &a.out, &name)?;
+    println!(
+        "exported {} to {} (core.onnx sha256 {})",
+        m.name,
+        a.out.display(),
+        &m.core.sha256[..16]
+    );
+    Ok(())
+}

@@ -1,0 +1,264 @@
+//! CBEM (docs/DESIGN.md §5): a small 2-D network that predicts, per pixel, whether the frozen core model's
+//! disparity is wrong by more than 1 px, from the left-right reconstruction error E_LR and the
+//! core's own uncertainty sigma. The network is trained
+//! by `cbem-train` (step 2 of the routine) and exported as `cbem.onnx`.
+//!
+//! Inputs, both at full resolution, [B, 1, H, W]:
+//! - E_LR = |W(Ir, d) - Il|: the right view warped by the core's left disparity with linear
+//!   interpolation along x ([`ops::warp_features`] with one hypothesis; samples that fall outside
+//!   the image count as 0, so there E_LR is the left intensity itself, a cue for pixels whose match
+//!   left the view), minus the left view, on the [0, 1] intensities. There is one band, so the
+//!   mean over channels of docs/DESIGN.md §5 is the identity.
+//! - sigma / [`CbemConfig::sigma_scale`]: the core's sigma in pixels divided by a fixed scale
+//!   (4 px) rather than by dmax, so that the input means the same thing for models of any range
+//!   and is O(1) where it matters (sigma of 0.5 to a few px separates right from wrong).
+
+use crate::error::{Error, Result};
+use crate::layers::{self, act, Act, Conv2d, Emit, EmitResult};
+use crate::ops;
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use cbem_core::contract::{CBEM_INPUTS, CBEM_OUTPUT, CBEM_SIZE_MULTIPLE};
+use cbem_export::{Dim, GraphBuilder};
+use serde::{Deserialize, Serialize};
+
+/// H and W are padded to a multiple of this inside the network: the encoders halve the size and
+/// each hourglass halves it twice more, and the way back up must land on the same sizes.
+const SIZE_MULTIPLE: usize = CBEM_SIZE_MULTIPLE;
+
+/// Architecture of CBEM.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct CbemConfig {
+    /// Preset this configuration came from.
+    pub preset: String,
+    /// Width of each input's encoder (full resolution, then 1/2).
+    pub enc_channels: usize,
+    /// Width of the hourglasses at 1/2 (2x at 1/4, 4x at 1/8).
+    pub hg_channels: usize,
+    /// Number of cascaded 2-D hourglasses (docs/DESIGN.md §5: two).
+    pub hourglasses: usize,
+    /// The core's sigma (pixels) is divided by this before it enters the network.
+    pub sigma_scale: f32,
+}
+
+impl CbemConfig {
+    /// Named presets: `tiny` (about 48 k weights; its 300 default steps at crops of 128 take
+    /// about 30 s on 2 CPU cores) and `small` (about 190 k weights, roughly 3x slower per step).
+    pub fn preset(name: &str) -> Result<Self> {
+        let (enc, hg) = match name {
+            "tiny" => (4, 8),
+            "small" => (8, 16),
+            _ => {
+                return Err(Error::UnknownPreset {
+                    family: "CBEM",
+                    name: name.into(),
+                    known: "tiny or small",
+                })
+            }
+        };
+        Ok(CbemConfig {
+            preset: name.into(),
+            enc_channels: enc,
+            hg_channels: hg,
+            hourglasses: 2,
+            sigma_scale: 4.0,
+        })
+    }
+}
+
+/// The CBEM network; weights under the VarBuilder paths "cbem.*".
+#[derive(Debug, Clone)]
+pub struct CbemModel {
+    cfg: CbemConfig,
+    enc_e: (Act<Conv2d>, Act<Conv2d>),
+    enc_s: (Act<Conv2d>, Act<Conv2d>),
+    fuse: Act<Conv2d>,
+    hourglasses: Vec<layers::Hourglass2d>,
+    head: Conv2d,
+}
+
+impl CbemModel {
+    /// Builds the network under `vb.pp("cbem")`.
+    pub fn new(vb: VarBuilder, cfg: &CbemConfig) -> candle_core::Result<Self> {
+        let vb = vb.pp("cbem");
+        let (c, h) = (cfg.enc_channels, cfg.hg_channels);
+        // one encoder per input: conv 3x3 at full resolution, then stride 2 to 1/2
+        let enc = |name: &str| -> candle_core::Result<(Act<Conv2d>, Act<Conv2d>)> {
+            Ok((
+                act(layers::conv2d(vb.pp(format!("{name}.conv0")), 1, c, 3, 1)?),
+                act(layers::conv2d(vb.pp(format!("{name}.conv1")), c, c, 3, 2)?),
+            ))
+        };
+        Ok(CbemModel {
+            cfg: cfg.clone(),
+            enc_e: enc("enc_elr")?,
+            enc_s: enc("enc_sigma")?,
+            fuse: act(layers::conv2d(vb.pp("fuse"), 2 * c, h, 3, 1)?),
+            hourglasses: (0..cfg.hourglasses)
+                .map(|i| layers::hourglass2d(vb.pp(format!("hg{i}")), h))
+                .collect::<candle_core::Result<_>>()?,
+            head: layers::conv2d(vb.pp("head"), h, 1, 1, 1)?,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &CbemConfig {
+        &self.cfg
+    }
+
+    /// E_LR = |W(Ir, d) - Il| for [B, 1, H, W] views in [0, 1] and the left disparity (pixels).
+    pub fn e_lr(left: &Tensor, right: &Tensor, disp: &Tensor) -> candle_core::Result<Tensor> {
+        ops::warp_features(right, disp)?
+            .squeeze(2)?
+            .sub(left)?
+            .abs()
+    }
+
+    /// E_LR and the core's sigma (pixels), both [B, 1, H, W] of any size -> the logit of
+    /// "the core's disparity is off by more than 1 px", [B, 1, H, W].
+    pub fn forward(&self, e_lr: &Tensor, sigma: &Tensor) -> candle_core::Result<Tensor> {
+        let (_, _, h, w) = e_lr.dims4()?;
+        let e = ops::pad_to_multiple(e_lr, SIZE_MULTIPLE)?;
+        let s = ops::pad_to_multiple(sigma, SIZE_MULTIPLE)?;
+        let mut x = self.stem(&e, &s)?;
+        for hg in &self.hourglasses {
+            x = hg.forward(&x)?;
+        }
+        let logit = self.head.forward(&x)?;
+        ops::upsample_bilinear(&logit, 2)?
+            .narrow(2, 0, h)?
+            .narrow(3, 0, w)
+    }
+
+    /// The two encoders, their concatenation and the fusing conv: E_LR and sigma (pixels), both
+    /// already padded to a multiple of 8 -> [B, hg_channels, H/2, W/2]. Public so that this part,
+    /// which has only Conv, LeakyRelu, Mul and Concat, can be checked against candle-onnx too.
+    pub fn stem(&self, e_lr: &Tensor, sigma: &Tensor) -> candle_core::Result<Tensor> {
+        let s = (sigma * (1.0 / self.cfg.sigma_scale) as f64)?;
+        let fe = self.enc_e.1.forward(&self.enc_e.0.forward(e_lr)?)?;
+        let fs = self.enc_s.1.forward(&self.enc_s.0.forward(&s)?)?;
+        self.fuse.forward(&Tensor::cat(&[&fe, &fs], 1)?)
+    }
+
+    /// ONNX emission of [`CbemModel::stem`].
+    pub fn emit_stem(&self, g: &mut GraphBuilder, e_lr: &str, sigma: &str) -> EmitResult {
+        let s = g.mul_scalar(sigma, 1.0 / self.cfg.sigma_scale);
+        let t = self.enc_e.0.emit(g, e_lr)?;
+        let fe = self.enc_e.1.emit(g, &t)?;
+        let t = self.enc_s.0.emit(g, &s)?;
+        let fs = self.enc_s.1.emit(g, &t)?;
+        let cat = g.concat(&[&fe, &fs], 1);
+        self.fuse.emit(g, &cat)
+    }
+
+    /// The score sigmoid(logit) from the views and the core's outputs: what `cbem.onnx` computes.
+    pub fn score(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        disp: &Tensor,
+        sigma: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        let e = Self::e_lr(left, right, disp)?;
+        candle_nn::ops::sigmoid(&self.forward(&e, sigma)?)
+    }
+
+    /// Emits E_LR from graph values `left`, `right`, `disparity` ([N, 1, H, W]).
+    pub fn emit_e_lr(g: &mut GraphBuilder, left: &str, right: &str, disp: &str) -> String {
+        let wr = ops::emit_warp_features(g, right, disp, 1, 1);
+        let wr = g.squeeze(&wr, &[2]);
+        let d = g.sub(&wr, left);
+        g.node("Abs", &[&d], vec![])
+    }
+
+    /// Emits [`CbemModel::forward`] on graph values `e_lr` and `sigma`; returns the logit.
+    pub fn emit(&self, g: &mut GraphBuilder, e_lr: &str, sigma: &str) -> EmitResult {
+        let e = ops::emit_pad_to_multiple(g, e_lr, SIZE_MULTIPLE);
+        let s = ops::emit_pad_to_multiple(g, sigma, SIZE_MULTIPLE);
+        let mut x = self.emit_stem(g, &e, &s)?;
+        for hg in &self.hourglasses {
+            x = hg.emit(g, &x)?;
+        }
+        let logit = self.head.emit(g, &x)?;
+        let up = ops::emit_upsample_bilinear(g, &logit, 2);
+        Ok(ops::emit_crop_like(g, &up, e_lr))
+    }
+
+    /// The CBEM graph: inputs `left`, `right` (the views as the core gets them, [0, 1]),
+    /// `disparity`, `sigma` (the core graph's outputs), all f32 [N, 1, H, W] of any H and W;
+    /// output `score` f32 [N, 1, H, W] in (0, 1), higher = more likely off by more than 1 px.
+    ///
+    /// A graph of its own rather than one combined with the core: a runner can compute the score
+    /// on tiles of the core's (already stitched) output with its own tiling, and model folders
+    /// without CBEM keep the unchanged `core.onnx` contract. E_LR is computed inside the graph
+    /// (the same GatherElements linear warp as the cascade's feature warp), so the runner feeds
+    /// only what it already has.
+    pub fn to_onnx(&self) -> cbem_export::Result<cbem_export::candle_onnx::onnx::ModelProto> {
+        let mut g = GraphBuilder::new("cbem-score");
+        let dims: Vec<Dim> = vec!["N".into(), 1.into(), "H".into(), "W".into()];
+        let names: Vec<String> = CBEM_INPUTS.iter().map(|n| g.input(n, &dims)).collect();
+        g.push_scope("e_lr");
+        let e = Self::emit_e_lr(&mut g, &names[0], &names[1], &names[2]);
+        g.pop_scope();
+        g.push_scope("cbem");
+        let logit = self.emit(&mut g, &e, &names[3])?;
+        let score = g.node("Sigmoid", &[&logit], vec![]);
+        g.pop_scope();
+        g.output(&score, CBEM_OUTPUT, &dims);
+        Ok(g.finish(env!("CARGO_PKG_VERSION")))
+    }
+}
+
+/// Builds CBEM and its variables.
+pub fn build_cbem(cfg: &CbemConfig) -> Result<(VarMap, CbemModel)> {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let m = CbemModel::new(vb, cfg)?;
+    Ok((vm, m))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::{named_vars, seeded_init};
+
+    #[test]
+    fn forward_keeps_odd_sizes_and_names_weights_under_cbem() {
+        let (vm, m) = build_cbem(&CbemConfig::preset("tiny").unwrap()).unwrap();
+        seeded_init(&vm, 1).unwrap();
+        let dev = Device::Cpu;
+        let e = Tensor::rand(0f32, 1., (2, 1, 37, 53), &dev).unwrap();
+        let s = Tensor::rand(0f32, 4., (2, 1, 37, 53), &dev).unwrap();
+        let z = m.forward(&e, &s).unwrap();
+        assert_eq!(z.dims(), &[2, 1, 37, 53]);
+        let names: Vec<String> = named_vars(&vm).into_iter().map(|(k, _)| k).collect();
+        assert!(names.iter().all(|n| n.starts_with("cbem.")), "{names:?}");
+        assert!(
+            names.iter().any(|n| n == "cbem.hg1.up6.weight"),
+            "{names:?}"
+        );
+    }
+
+    #[test]
+    fn e_lr_is_zero_for_the_true_shift_inside_the_image() {
+        let dev = Device::Cpu;
+        let right: Vec<f32> = (0..20)
+            .map(|i| (i as f32 * 0.3).sin() * 0.5 + 0.5)
+            .collect();
+        let left: Vec<f32> = (0..20)
+            .map(|x| if x >= 3 { right[x - 3] } else { 0.3 })
+            .collect();
+        let l = Tensor::from_vec(left.clone(), (1, 1, 1, 20), &dev).unwrap();
+        let r = Tensor::from_vec(right, (1, 1, 1, 20), &dev).unwrap();
+        let d = Tensor::full(3f32, (1, 1, 1, 20), &dev).unwrap();
+        let e: Vec<f32> = CbemModel::e_lr(&l, &r, &d)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(e[3..].iter().all(|v| v.abs() < 1e-6), "{e:?}");
+        // outside the right view the warp reads zeros: E_LR is the left intensity
+        assert!((e[0] - 0.3).abs() < 1e-6);
+    }
+}
