@@ -1,6 +1,6 @@
 //! The library's one error type.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Everything that can go wrong in the `cbem` library. Messages are one line and name the file.
 #[derive(Debug, thiserror::Error)]
@@ -55,9 +55,110 @@ pub enum Error {
         /// Second height.
         b_h: usize,
     },
-    /// Bad arguments or configuration.
+    /// Bad arguments or configuration. Kept for the other crates of the workspace, which build it
+    /// from their own checks; this crate uses the structured variants below instead.
     #[error("{0}")]
     Invalid(String),
+    /// A name that is not one of a fixed set (a dataset format, ...).
+    #[error("unknown {kind} '{name}' (expected {expected})")]
+    UnknownName {
+        /// What kind of name it is.
+        kind: &'static str,
+        /// The name given.
+        name: String,
+        /// The accepted names, in prose.
+        expected: &'static str,
+    },
+    /// A dataset folder that does not follow its layout (missing folders, unpaired files).
+    #[error("{}: {reason}", path.display())]
+    Layout {
+        /// The folder or file concerned.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// An in-memory image whose values do not match its size, or a size no file can hold.
+    #[error("{}: {reason}", path.display())]
+    Raster {
+        /// The file being read or written.
+        path: PathBuf,
+        /// What does not fit.
+        reason: String,
+    },
+    /// The `tiff` encoder failed on a whole-image write.
+    #[error("{}: TIFF encoding failed: {source}", path.display())]
+    TiffEncode {
+        /// The file being written.
+        path: PathBuf,
+        /// The encoder's error.
+        source: tiff::TiffError,
+    },
+    /// The PNG encoder failed.
+    #[error("{}: PNG encoding failed: {source}", path.display())]
+    PngEncode {
+        /// The file being written.
+        path: PathBuf,
+        /// The encoder's error.
+        source: image::ImageError,
+    },
+    /// A window request that selects no pixel of a streamed image.
+    #[error("empty window {x0}..{x1} x {y0}..{y1}")]
+    EmptyWindow {
+        /// First column.
+        x0: usize,
+        /// Column after the last.
+        x1: usize,
+        /// First row.
+        y0: usize,
+        /// Row after the last.
+        y1: usize,
+    },
+    /// A streamed chunk asked for columns it does not hold (an internal invariant).
+    #[error("chunk {cx},{cy} has no columns in {x0}..{x1}")]
+    ChunkColumns {
+        /// Chunk column.
+        cx: usize,
+        /// Chunk row.
+        cy: usize,
+        /// First column asked for.
+        x0: usize,
+        /// Column after the last asked for.
+        x1: usize,
+    },
+    /// A streaming writer used against its contract (sizes, order, overlap, unfinished output).
+    #[error("{}: {reason}", path.display())]
+    Writer {
+        /// The output file.
+        path: PathBuf,
+        /// What was wrong with the call.
+        reason: String,
+    },
+    /// A model folder's manifest lists a file the folder does not hold.
+    #[error("model folder {} lists {file} but the file is missing", dir.display())]
+    ManifestMissing {
+        /// The model folder.
+        dir: PathBuf,
+        /// The listed file name.
+        file: String,
+    },
+    /// A model file whose sha256 differs from the manifest's.
+    #[error("{}: sha256 {got} does not match model.json ({want})", path.display())]
+    Checksum {
+        /// The file concerned.
+        path: PathBuf,
+        /// The checksum of its bytes.
+        got: String,
+        /// The checksum the manifest lists.
+        want: String,
+    },
+    /// A library function called with arguments it cannot work with.
+    #[error("{function}: {reason}")]
+    Argument {
+        /// The function called.
+        function: &'static str,
+        /// What is wrong with the arguments.
+        reason: String,
+    },
     /// A JSON document could not be parsed or written.
     #[error("{}: {source}", path.display())]
     Json {
@@ -77,6 +178,33 @@ impl Error {
         Error::Io {
             path: path.into(),
             source,
+        }
+    }
+
+    /// A [`Error::Decode`] for `path`.
+    pub(crate) fn decode(path: &Path, msg: impl Into<String>) -> Self {
+        Error::Decode {
+            path: path.to_path_buf(),
+            msg: msg.into(),
+        }
+    }
+
+    /// An [`Error::Unsupported`] for `path`.
+    pub(crate) fn unsupported(path: &Path, msg: impl Into<String>) -> Self {
+        Error::Unsupported {
+            path: path.to_path_buf(),
+            msg: msg.into(),
+        }
+    }
+
+    /// A decoder error of the `tiff` crate, sorted into unsupported (valid TIFF we do not read,
+    /// or over the decoding limit, described by `limit`) and undecodable (corrupt, truncated),
+    /// so callers can tell a user's format choice from a damaged file.
+    pub(crate) fn tiff_decode(path: &Path, e: tiff::TiffError, limit: &str) -> Self {
+        match e {
+            tiff::TiffError::UnsupportedError(u) => Error::unsupported(path, u.to_string()),
+            tiff::TiffError::LimitsExceeded => Error::unsupported(path, limit),
+            other => Error::decode(path, other.to_string()),
         }
     }
 }

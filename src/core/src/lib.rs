@@ -1,14 +1,25 @@
-//! cbem-stereo's candle-free core: the data layer, TIFF / PNG / PFM I/O, the synthetic generator,
-//! metrics and the model manifest, shared by training and the onnxruntime runner.
+//! cbem-stereo's candle-free core: the shared contract, images and their file formats (PNG,
+//! PFM, TIFF whole and streamed), datasets, the synthetic generator, metrics and the model
+//! manifest, shared by training and the onnxruntime runner.
 
+#![warn(missing_docs)]
+
+mod compat;
 pub mod contract;
-pub mod data;
+pub mod dataset;
 pub mod error;
 pub mod fsutil;
 pub mod io;
 pub mod manifest;
 pub mod metrics;
+pub mod plane;
 pub mod progress;
+pub mod raster;
+pub mod synth;
 pub mod sys;
+pub mod viz;
 
 pub use error::{Error, Result};
+
+// Old module path, kept until the other crates move (see `compat`).
+pub use compat::data;

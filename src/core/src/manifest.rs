@@ -83,11 +83,10 @@ impl Manifest {
         for f in m.files() {
             let p = dir.join(&f.file);
             if !p.is_file() {
-                return Err(Error::Invalid(format!(
-                    "model folder {} lists {} but the file is missing",
-                    dir.display(),
-                    f.file
-                )));
+                return Err(Error::ManifestMissing {
+                    dir: dir.to_path_buf(),
+                    file: f.file.clone(),
+                });
             }
         }
         Ok(m)
@@ -106,11 +105,11 @@ impl Manifest {
         for f in self.files() {
             let got = sha256_file(&dir.join(&f.file))?;
             if got != f.sha256 {
-                return Err(Error::Invalid(format!(
-                    "{}: sha256 {got} does not match model.json ({})",
-                    dir.join(&f.file).display(),
-                    f.sha256
-                )));
+                return Err(Error::Checksum {
+                    path: dir.join(&f.file),
+                    got,
+                    want: f.sha256.clone(),
+                });
             }
         }
         Ok(())

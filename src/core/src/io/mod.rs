@@ -1,4 +1,16 @@
-//! Streaming raster I/O for scenes of any size.
+//! File formats: reading by signature, PNG, PFM and TIFF (whole-image and streaming).
 
-pub mod stream;
-pub mod tiffout;
+pub mod pfm;
+pub mod png;
+pub mod read;
+pub mod tiff;
+
+#[cfg(test)]
+mod tests;
+
+pub use pfm::write_pfm;
+pub use png::{write_png_rgb, write_raster_png};
+pub use read::{read_disparity, read_raster};
+
+// Old module paths, kept until the other crates move (see `crate::compat`).
+pub use crate::compat::io::{stream, tiffout};

@@ -1,7 +1,7 @@
 //! Training-time augmentation: random crops and per-view photometric jitter.
 
-use super::dataset::StereoSample;
-use super::raster::Plane;
+use super::sample::StereoSample;
+use crate::plane::Plane;
 use rand::Rng;
 
 /// Crops the same `w` x `h` window out of both views and the ground truth.

@@ -2,52 +2,24 @@
 //! the chunks (tiles or strips) a window touches, so that peak memory depends on the window and
 //! the chunk size, never on the scene's width or height.
 //!
-//! `crate::data::raster` decodes whole images, which is right for training tiles but not for
+//! [`crate::io::read`] decodes whole images, which is right for training tiles but not for
 //! satellite scenes tens of thousands of pixels on a side; this is the runner's own streaming
-//! counterpart with the same conventions (intensity normalisation, GeoTIFF tags). The writers
-//! live in [`crate::io::tiffout`] and are re-exported here.
+//! counterpart with the same conventions (intensity normalisation, GeoTIFF tags, accepted
+//! colour types).
 
-use crate::data::raster::{GeoTags, Plane};
+use super::color::{bands_and_bits, bit_depth};
+use super::geo::{read_geo, GeoTags};
+use crate::contract::{full_scale, INTENSITY_BANDS};
 use crate::error::{Error, Result};
+use crate::plane::Plane;
 use std::fs::File;
 use std::io::{BufReader, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use tiff::decoder::{ChunkType, Decoder, DecodingResult, Limits};
 use tiff::tags::Tag;
 
-pub use crate::io::tiffout::{tiff_tile, SampleType, StripWriter, TileWriter};
-
-fn decode_err(path: &Path, msg: impl Into<String>) -> Error {
-    Error::Decode {
-        path: path.to_path_buf(),
-        msg: msg.into(),
-    }
-    .into()
-}
-
-fn unsupported(path: &Path, msg: impl Into<String>) -> Error {
-    Error::Unsupported {
-        path: path.to_path_buf(),
-        msg: msg.into(),
-    }
-    .into()
-}
-
 fn tiff_err(path: &Path, e: tiff::TiffError) -> Error {
-    match e {
-        tiff::TiffError::UnsupportedError(u) => unsupported(path, u.to_string()),
-        tiff::TiffError::LimitsExceeded => {
-            unsupported(path, "a TIFF chunk exceeds the decoding limit")
-        }
-        other => decode_err(path, other.to_string()),
-    }
-}
-
-fn io_err(path: &Path, source: std::io::Error) -> Error {
-    Error::Io {
-        path: path.to_path_buf(),
-        source,
-    }
+    Error::tiff_decode(path, e, "a TIFF chunk exceeds the decoding limit")
 }
 
 /// Scene-wide facts from one streaming pass over a view.
@@ -131,135 +103,64 @@ impl Source {
     /// the layout, the band count and bit depth, and that every chunk lies inside the file (a
     /// truncated TIFF fails here, before any output exists).
     pub fn open(path: &Path) -> Result<Source> {
-        let mut file = File::open(path).map_err(|e| io_err(path, e))?;
+        let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
         let mut magic = [0u8; 4];
-        let n = std::io::Read::read(&mut file, &mut magic).map_err(|e| io_err(path, e))?;
+        let n = std::io::Read::read(&mut file, &mut magic).map_err(|e| Error::io(path, e))?;
         let magic = &magic[..n];
         if magic.starts_with(b"\x89PNG") {
             drop(file);
-            let raster = crate::data::raster::read_raster(path)?;
-            let plane = raster.intensity(path)?;
-            return Ok(Source {
-                path: path.to_path_buf(),
-                width: raster.width,
-                height: raster.height,
-                bands: raster.bands,
-                bit_depth: raster.bit_depth,
-                geo: raster.geo,
-                kind: Kind::Memory(plane),
-            });
+            return Source::open_png(path);
         }
         if !(magic.starts_with(b"II") || magic.starts_with(b"MM")) {
-            return Err(decode_err(
+            return Err(Error::decode(
                 path,
                 "neither PNG nor TIFF (unknown file signature)",
             ));
         }
-        file.seek(SeekFrom::Start(0)).map_err(|e| io_err(path, e))?;
-        let file_len = file.metadata().map_err(|e| io_err(path, e))?.len();
+        file.seek(SeekFrom::Start(0))
+            .map_err(|e| Error::io(path, e))?;
+        Source::open_tiff(path, file)
+    }
+
+    /// PNG has no random access worth the name: decoded whole, kept as intensity.
+    fn open_png(path: &Path) -> Result<Source> {
+        let raster = crate::io::read::read_raster(path)?;
+        let plane = raster.intensity(path)?;
+        Ok(Source {
+            path: path.to_path_buf(),
+            width: raster.width,
+            height: raster.height,
+            bands: raster.bands,
+            bit_depth: raster.bit_depth,
+            geo: raster.geo,
+            kind: Kind::Memory(plane),
+        })
+    }
+
+    fn open_tiff(path: &Path, file: File) -> Result<Source> {
+        let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
         let mut dec = Decoder::new(BufReader::new(file))
             .map_err(|e| tiff_err(path, e))?
             .with_limits(Limits::default());
         let (w, h) = dec.dimensions().map_err(|e| tiff_err(path, e))?;
         let (width, height) = (w as usize, h as usize);
-        use tiff::ColorType as C;
-        let (bands, bits) = match dec.colortype().map_err(|e| tiff_err(path, e))? {
-            C::Gray(b) => (1usize, b),
-            C::RGB(b) => (3, b),
-            C::RGBA(b) => (4, b),
-            C::Multiband {
-                bit_depth,
-                num_samples,
-            } => (num_samples as usize, bit_depth),
-            C::GrayA(_) => {
-                return Err(unsupported(
-                    path,
-                    "2 bands (grey + alpha); expected 1, 3 or 4",
-                ))
-            }
-            other => return Err(unsupported(path, format!("TIFF colour type {other:?}"))),
-        };
-        if !matches!(bands, 1 | 3 | 4) {
-            return Err(unsupported(
-                path,
-                format!("{bands} bands; expected 1, 3 or 4"),
-            ));
-        }
+        let ct = dec.colortype().map_err(|e| tiff_err(path, e))?;
+        let (bands, bits) = bands_and_bits(path, ct)?;
         let format = dec
             .find_tag_unsigned_vec::<u16>(Tag::SampleFormat)
             .map_err(|e| tiff_err(path, e))?
             .and_then(|v| v.first().copied())
             .unwrap_or(1);
-        let bit_depth = match (bits, format) {
-            (8, 1) => 8,
-            (16, 1) => 16,
-            (32, 3) if bands == 1 => 32,
-            (32, 3) => {
-                return Err(unsupported(
-                    path,
-                    format!("float32 with {bands} bands; expected 1"),
-                ))
-            }
-            _ => {
-                let kind = match format {
-                    2 => "signed integer",
-                    3 => "float",
-                    _ => "unsigned integer",
-                };
-                return Err(unsupported(
-                    path,
-                    format!("{bits}-bit {kind} samples; expected unsigned 8/16-bit or float32"),
-                ));
-            }
-        };
+        let bit_depth = bit_depth(path, bits, format, bands)?;
         let planar = dec
             .find_tag_unsigned::<u16>(Tag::PlanarConfiguration)
             .map_err(|e| tiff_err(path, e))?
             .unwrap_or(1)
             == 2
             && bands > 1;
-        let (offsets_tag, counts_tag) = match dec.get_chunk_type() {
-            ChunkType::Strip => (Tag::StripOffsets, Tag::StripByteCounts),
-            ChunkType::Tile => (Tag::TileOffsets, Tag::TileByteCounts),
-        };
-        let offsets = dec
-            .find_tag_unsigned_vec::<u64>(offsets_tag)
-            .map_err(|e| tiff_err(path, e))?
-            .unwrap_or_default();
-        let counts = dec
-            .find_tag_unsigned_vec::<u64>(counts_tag)
-            .map_err(|e| tiff_err(path, e))?
-            .unwrap_or_default();
-        let (cw, ch) = dec.chunk_dimensions();
-        let (chunk_w, chunk_h) = (cw as usize, ch as usize);
-        if chunk_w == 0 || chunk_h == 0 {
-            return Err(decode_err(path, "zero chunk size"));
-        }
-        let across = width.div_ceil(chunk_w);
-        let chunks_per_plane = across * height.div_ceil(chunk_h);
-        let want = chunks_per_plane * if planar { bands } else { 1 };
-        if offsets.len() != want || counts.len() != want {
-            return Err(decode_err(
-                path,
-                format!(
-                    "{} chunk offsets and {} byte counts, the layout needs {want}",
-                    offsets.len(),
-                    counts.len()
-                ),
-            ));
-        }
-        for (i, (o, c)) in offsets.iter().zip(&counts).enumerate() {
-            if o.saturating_add(*c) > file_len {
-                return Err(decode_err(
-                    path,
-                    format!(
-                        "truncated file: chunk {i} ends at byte {} but the file has {file_len}",
-                        o.saturating_add(*c)
-                    ),
-                ));
-            }
-        }
-        let geo = read_geo(path, &mut dec)?;
+        let chunks = TiffChunks::new(path, dec, (width, height), bands, planar, file_len)?;
+        let mut chunks = Box::new(chunks);
+        let geo = read_geo(path, &mut chunks.dec)?;
         Ok(Source {
             path: path.to_path_buf(),
             width,
@@ -267,15 +168,7 @@ impl Source {
             bands,
             bit_depth,
             geo,
-            kind: Kind::Tiff(Box::new(TiffChunks {
-                dec,
-                chunk_w,
-                chunk_h,
-                across,
-                planar,
-                chunks_per_plane,
-                cache: Vec::new(),
-            })),
+            kind: Kind::Tiff(chunks),
         })
     }
 
@@ -294,9 +187,7 @@ impl Source {
     pub fn window(&mut self, x0: usize, x1: usize, y0: usize, y1: usize) -> Result<Plane> {
         let (x1, y1) = (x1.min(self.width), y1.min(self.height));
         if x0 >= x1 || y0 >= y1 {
-            return Err(Error::Invalid(format!(
-                "empty window {x0}..{x1} x {y0}..{y1}"
-            )));
+            return Err(Error::EmptyWindow { x0, x1, y0, y1 });
         }
         let w = self.width;
         let facts = Facts {
@@ -388,8 +279,7 @@ impl Source {
                 count: bad,
                 x,
                 y,
-            }
-            .into());
+            });
         }
         let mean = if n > 0 { sum / n as f64 } else { 0.0 };
         let var = if n > 0 {
@@ -405,6 +295,68 @@ impl Source {
 }
 
 impl TiffChunks {
+    /// Reads the chunk layout and checks that it matches the image and that every chunk lies
+    /// inside the file's `file_len` bytes.
+    fn new(
+        path: &Path,
+        mut dec: Decoder<BufReader<File>>,
+        (width, height): (usize, usize),
+        bands: usize,
+        planar: bool,
+        file_len: u64,
+    ) -> Result<TiffChunks> {
+        let (offsets_tag, counts_tag) = match dec.get_chunk_type() {
+            ChunkType::Strip => (Tag::StripOffsets, Tag::StripByteCounts),
+            ChunkType::Tile => (Tag::TileOffsets, Tag::TileByteCounts),
+        };
+        let offsets = dec
+            .find_tag_unsigned_vec::<u64>(offsets_tag)
+            .map_err(|e| tiff_err(path, e))?
+            .unwrap_or_default();
+        let counts = dec
+            .find_tag_unsigned_vec::<u64>(counts_tag)
+            .map_err(|e| tiff_err(path, e))?
+            .unwrap_or_default();
+        let (cw, ch) = dec.chunk_dimensions();
+        let (chunk_w, chunk_h) = (cw as usize, ch as usize);
+        if chunk_w == 0 || chunk_h == 0 {
+            return Err(Error::decode(path, "zero chunk size"));
+        }
+        let across = width.div_ceil(chunk_w);
+        let chunks_per_plane = across * height.div_ceil(chunk_h);
+        let want = chunks_per_plane * if planar { bands } else { 1 };
+        if offsets.len() != want || counts.len() != want {
+            return Err(Error::decode(
+                path,
+                format!(
+                    "{} chunk offsets and {} byte counts, the layout needs {want}",
+                    offsets.len(),
+                    counts.len()
+                ),
+            ));
+        }
+        for (i, (o, c)) in offsets.iter().zip(&counts).enumerate() {
+            if o.saturating_add(*c) > file_len {
+                return Err(Error::decode(
+                    path,
+                    format!(
+                        "truncated file: chunk {i} ends at byte {} but the file has {file_len}",
+                        o.saturating_add(*c)
+                    ),
+                ));
+            }
+        }
+        Ok(TiffChunks {
+            dec,
+            chunk_w,
+            chunk_h,
+            across,
+            planar,
+            chunks_per_plane,
+            cache: Vec::new(),
+        })
+    }
+
     fn window(
         &mut self,
         f: Facts<'_>,
@@ -468,25 +420,23 @@ impl TiffChunks {
         let nrows = self.chunk_h.min(f.h - y0);
         let (k0, k1) = (keep.0.max(cx0), keep.1.min(cx0 + self.chunk_w).min(f.w));
         if k0 >= k1 {
-            return Err(Error::Invalid(format!(
-                "chunk {cx},{cy} has no columns in {}..{}",
-                keep.0, keep.1
-            )));
+            return Err(Error::ChunkColumns {
+                cx,
+                cy,
+                x0: keep.0,
+                x1: keep.1,
+            });
         }
         let cols = k1 - k0;
-        let used = f.bands.min(3);
-        let scale = match f.bits {
-            8 => 255.0,
-            16 => 65535.0,
-            _ => 1.0,
-        };
+        let used = f.bands.min(INTENSITY_BANDS);
+        let scale = full_scale(f.bits);
         let mut out = vec![0.0f32; nrows * cols];
         let planes = if self.planar { used } else { 1 };
         let spp = if self.planar { 1 } else { f.bands };
         let take = if self.planar { 1 } else { used };
         for p in 0..planes {
             let idx = p * self.chunks_per_plane + cy * self.across + cx;
-            let idx32 = u32::try_from(idx).map_err(|_| decode_err(path, "too many chunks"))?;
+            let idx32 = u32::try_from(idx).map_err(|_| Error::decode(path, "too many chunks"))?;
             let (dw, dh) = self
                 .dec
                 .image_chunk_data_dims(idx32)
@@ -496,7 +446,7 @@ impl TiffChunks {
             let rows = dh.min(nrows);
             let (c0, c1) = (k0 - cx0, (k1 - cx0).min(dw));
             let short = || {
-                decode_err(
+                Error::decode(
                     path,
                     format!("chunk {idx} decoded short or with an unexpected sample type"),
                 )
@@ -578,16 +528,11 @@ impl ChunkDims for Decoder<BufReader<File>> {
     }
 }
 
-fn read_geo<R: std::io::Read + std::io::Seek>(
-    path: &Path,
-    dec: &mut Decoder<R>,
-) -> Result<Option<GeoTags>> {
-    Ok(crate::data::raster::read_geo(path, dec)?)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::io::tiff::layout::SampleType;
+    use crate::io::tiff::strip::StripWriter;
 
     /// A hand-made uncompressed tiled RGB TIFF (the `tiff` encoder writes strips only).
     fn tiled_rgb16(
@@ -664,7 +609,7 @@ mod tests {
         tiled_rgb16(&path, w, h, 16, |x, y, b| {
             ((x * 911 + y * 37 + b * 5000) % 65536) as u16
         });
-        let whole = crate::data::raster::read_raster(&path)
+        let whole = crate::io::read::read_raster(&path)
             .unwrap()
             .intensity(&path)
             .unwrap();
@@ -702,7 +647,7 @@ mod tests {
         tiled_rgb16(&path, w, h, 16, |x, y, b| {
             ((x * 911 + y * 37 + b * 5000) % 65536) as u16
         });
-        let whole = crate::data::raster::read_raster(&path)
+        let whole = crate::io::read::read_raster(&path)
             .unwrap()
             .intensity(&path)
             .unwrap();
@@ -741,7 +686,7 @@ mod tests {
             .unwrap();
         img.rows_per_strip(3).unwrap();
         img.write_data(&data).unwrap();
-        let whole = crate::data::raster::read_raster(&path)
+        let whole = crate::io::read::read_raster(&path)
             .unwrap()
             .intensity(&path)
             .unwrap();
