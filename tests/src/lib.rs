@@ -1,6 +1,6 @@
 //! Shared helpers of the cross-crate tests: deterministic inputs and an exported tiny model.
 
-use cbem_core::data::raster::Plane;
+use cbem_core::plane::Plane;
 use cbem_nn::config::ModelConfig;
 use cbem_nn::init::{named_vars, seeded_init};
 use cbem_train::config::TrainConfig;

@@ -50,9 +50,9 @@ fn cbem_trains_resumes_exports_and_matches_its_graph() {
     cbem_train::export::export_run(&core, &model_dir, "tiny").unwrap();
     let core_sha = Manifest::load(&model_dir).unwrap().core.sha256;
     let labelled = t.join("labelled");
-    let mut synth = cbem_core::data::synth::domain("city-b").unwrap();
+    let mut synth = cbem_core::synth::domain("city-b").unwrap();
     synth.size = 64;
-    cbem_core::data::synth::write_us3d(&labelled, &synth, 1, 2, "SYN").unwrap();
+    cbem_core::synth::write_us3d(&labelled, &synth, 1, 2, "SYN").unwrap();
     let rc = run_config(&core, &labelled);
 
     let (a, b) = (t.join("cbem_a"), t.join("cbem_b"));

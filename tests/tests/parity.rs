@@ -17,16 +17,16 @@ const DISP_TOL: f32 = 1e-4;
 
 fn candle_forward(
     model: &CoreModel,
-    l: &cbem_core::data::raster::Plane,
-    r: &cbem_core::data::raster::Plane,
+    l: &cbem_core::plane::Plane,
+    r: &cbem_core::plane::Plane,
 ) -> (Vec<f32>, Vec<f32>) {
     candle_forward_with(model, l, r, None)
 }
 
 fn candle_forward_with(
     model: &CoreModel,
-    l: &cbem_core::data::raster::Plane,
-    r: &cbem_core::data::raster::Plane,
+    l: &cbem_core::plane::Plane,
+    r: &cbem_core::plane::Plane,
     stats: Option<(ViewStats, ViewStats)>,
 ) -> (Vec<f32>, Vec<f32>) {
     let dev = Device::Cpu;
@@ -113,7 +113,7 @@ fn exported_core_matches_candle_with_given_stats_and_defaults_to_per_image() {
     );
     // Feeding each plane's own statistics reproduces the default up to f32 rounding of the
     // statistics (the graph's own are f32 reductions, these are f64 sums rounded once).
-    let own = |p: &cbem_core::data::raster::Plane| {
+    let own = |p: &cbem_core::plane::Plane| {
         let n = p.data.len() as f64;
         let m = p.data.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
         let v = p

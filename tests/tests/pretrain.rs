@@ -2,10 +2,10 @@
 //! a fixture written in that layout, smooth-L1 training lowers the error against the ground
 //! truth, and `init_from` starts another run from the pretrained weights.
 
-use cbem_core::data::dataset::{list_pairs, load_sample, Format};
-use cbem_core::data::raster::{write_pfm, write_raster_png};
-use cbem_core::data::synth::{domain, generate_pair};
+use cbem_core::dataset::{list_pairs, load_sample, Format};
+use cbem_core::io::{write_pfm, write_raster_png};
 use cbem_core::metrics::DispStats;
+use cbem_core::synth::{domain, generate_pair};
 use cbem_nn::config::ModelConfig;
 use cbem_train::batch::{plane_tensor, tensor_plane};
 use cbem_train::config::TrainConfig;

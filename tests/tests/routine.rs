@@ -2,8 +2,8 @@
 //! writes its run folder, a second call skips finished steps, the fine-tuning stops early by its
 //! rule and resumes bit-exactly, and the exported folder carries the fine-tuned core and CBEM.
 
-use cbem_core::data::synth::{domain, write_us3d};
 use cbem_core::manifest::Manifest;
+use cbem_core::synth::{domain, write_us3d};
 use cbem_nn::cbem::CbemConfig;
 use cbem_nn::config::ModelConfig;
 use cbem_tests::weights;

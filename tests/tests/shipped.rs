@@ -1,9 +1,9 @@
 //! Guards the shipped `models/tiny`: it loads in the runner, its files match the sha256 values of
 //! its model.json, and on a fresh synthetic pair it stays well below a constant-zero prediction.
 
-use cbem_core::data::synth::{domain, generate_pair};
 use cbem_core::manifest::Manifest;
 use cbem_core::metrics::DispStats;
+use cbem_core::synth::{domain, generate_pair};
 use cbem_runner::model::Engine;
 use std::path::Path;
 
@@ -89,14 +89,14 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         vec![1, 2],
         "the runner's default for a model with CBEM"
     );
-    let pairs = cbem_core::data::dataset::list_pairs(
+    let pairs = cbem_core::dataset::list_pairs(
         &root.join("samples/city-c"),
-        cbem_core::data::dataset::Format::Us3d,
+        cbem_core::dataset::Format::Us3d,
     )
     .unwrap();
     assert_eq!(pairs.len(), 2);
     for p in &pairs {
-        let s = cbem_core::data::dataset::load_sample(p).unwrap();
+        let s = cbem_core::dataset::load_sample(p).unwrap();
         let (d, score) = engine.run(&s.left, &s.right).unwrap();
         assert!(score.data.iter().all(|v| (0.0..=1.0).contains(v)));
         let gt = s.disp.unwrap();

@@ -2,7 +2,7 @@
 //! bit-identical to an uninterrupted run (same steps, optimizer state and random streams), and the
 //! trained weights export and load in the runner.
 
-use cbem_core::data::synth::{domain, write_us3d};
+use cbem_core::synth::{domain, write_us3d};
 use cbem_nn::config::ModelConfig;
 use cbem_tests::weights;
 use cbem_train::config::TrainConfig;

@@ -18,8 +18,8 @@ pub enum FormatArg {
 
 impl FormatArg {
     /// The dataset layout.
-    pub fn format(self) -> cbem_core::data::dataset::Format {
-        use cbem_core::data::dataset::Format;
+    pub fn format(self) -> cbem_core::dataset::Format {
+        use cbem_core::dataset::Format;
         match self {
             FormatArg::Us3d => Format::Us3d,
             FormatArg::Whu => Format::Whu,

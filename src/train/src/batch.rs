@@ -5,9 +5,9 @@
 use crate::config::TrainConfig;
 use crate::error::{Error, Result};
 use candle_core::{Device, Tensor};
-use cbem_core::data::augment::{random_crop, PhotometricAug};
-use cbem_core::data::dataset::{list_pairs, load_sample, Format, StereoSample};
-use cbem_core::data::raster::Plane;
+use cbem_core::dataset::augment::{random_crop, PhotometricAug};
+use cbem_core::dataset::{list_pairs, load_sample, Format, StereoSample};
+use cbem_core::plane::Plane;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::path::Path;

@@ -3,7 +3,7 @@
 //! (red dots), on a log scale. Right panel: validation EPE (green) when ground truth exists.
 
 use crate::error::{Error, Result};
-use cbem_core::data::raster::write_png_rgb;
+use cbem_core::io::write_png_rgb;
 use std::path::Path;
 
 const W: usize = 900;

@@ -3,7 +3,7 @@
 
 use crate::values::FormatArg;
 use anyhow::{Context, Result};
-use cbem_core::data::dataset::{list_pairs, load_sample};
+use cbem_core::dataset::{list_pairs, load_sample};
 use cbem_core::metrics::{DispStats, EvalReport};
 use clap::Args;
 use std::path::PathBuf;

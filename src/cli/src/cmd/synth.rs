@@ -2,7 +2,7 @@
 
 use crate::values::DomainArg;
 use anyhow::{bail, Context, Result};
-use cbem_core::data::synth::{domain, write_us3d};
+use cbem_core::synth::{domain, write_us3d};
 use clap::Args;
 use std::path::PathBuf;
 use std::time::Instant;

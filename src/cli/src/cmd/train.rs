@@ -2,7 +2,7 @@
 
 use crate::values::{CbemPresetArg, FormatArg, PresetArg, StageArg};
 use anyhow::{Context, Result};
-use cbem_core::data::dataset::list_pairs;
+use cbem_core::dataset::list_pairs;
 use cbem_nn::cbem::CbemConfig;
 use cbem_nn::config::ModelConfig;
 use cbem_train::cbem_training::{CbemRunConfig, CbemTrainConfig};

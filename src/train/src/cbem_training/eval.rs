@@ -4,7 +4,7 @@ use crate::batch::plane_tensor;
 use crate::cbem_training::data::prepare;
 use crate::error::Result;
 use candle_core::Device;
-use cbem_core::data::dataset::StereoSample;
+use cbem_core::dataset::StereoSample;
 use cbem_nn::cbem::CbemModel;
 use cbem_nn::model::CoreModel;
 use serde::Serialize;

@@ -11,7 +11,7 @@ use crate::run::{self, files, save_tensors, var_tensors, RunFolder, Session, Sta
 use crate::trainer::{self, EpochEnd, Schedule, StepLoss, Task};
 use candle_core::{Device, Var};
 use candle_nn::VarMap;
-use cbem_core::data::dataset::Format;
+use cbem_core::dataset::Format;
 use cbem_nn::config::ModelConfig;
 use cbem_nn::init::{named_vars, seeded_init};
 use cbem_nn::loss;

@@ -4,8 +4,8 @@
 use crate::batch::{plane_tensor, tensor_plane};
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor};
-use cbem_core::data::augment::center_crop;
-use cbem_core::data::dataset::StereoSample;
+use cbem_core::dataset::augment::center_crop;
+use cbem_core::dataset::StereoSample;
 use cbem_core::metrics::DispStats;
 use cbem_nn::cbem::CbemModel;
 use cbem_nn::loss;

@@ -12,7 +12,7 @@ use crate::finetune::selfsup::{selfsup_loss, trust_mask, validate};
 use crate::run::{self, files, save_tensors, var_tensors, RunFolder, Session, Start};
 use crate::trainer::{self, EpochEnd, Schedule, StepLoss, Task};
 use candle_core::Device;
-use cbem_core::data::dataset::Format;
+use cbem_core::dataset::Format;
 use cbem_core::metrics::DispStats;
 use cbem_nn::cbem::CbemModel;
 use cbem_nn::config::ModelConfig;
