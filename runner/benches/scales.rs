@@ -9,9 +9,9 @@
 
 use cbem_core::data::synth::{domain, generate_pair};
 use cbem_core::metrics::{median, DispStats};
-use cbem_runner::fusion::{predict, ScaleChoice};
-use cbem_runner::model::Engine;
-use cbem_runner::postfilter::WeightedMedian;
+use cbem_runner::ort::Engine;
+use cbem_runner::post::fusion::{predict, ScaleChoice};
+use cbem_runner::post::WeightedMedian;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -21,8 +21,8 @@ fn main() -> anyhow::Result<()> {
         .find(|a| !a.starts_with('-'))
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/default"));
-    let lib = cbem_runner::ortlib::locate(None)?;
-    let env = cbem_runner::ortlib::init(&lib)?;
+    let lib = cbem_runner::ort::locate(None)?;
+    let env = cbem_runner::ort::init(&lib)?;
     let mut engine = Engine::load(&env, &dir, 2)?;
     let mut post = WeightedMedian::DEFAULT;
     post.score_votes &= engine.has_cbem();

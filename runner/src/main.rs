@@ -1,5 +1,6 @@
 //! `cbem-run` entry point: every failure ends as one `error: ...` line on stderr and exit code 1.
 
+use clap::error::{ContextKind, ErrorKind};
 use clap::Parser;
 use std::process::ExitCode;
 
@@ -11,46 +12,81 @@ fn main() -> ExitCode {
     match cbem_runner::cli::run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {}", e.one_line());
+            eprintln!("error: {}", cbem_runner::cli::message(&e));
             ExitCode::FAILURE
         }
     }
 }
 
-/// clap renders usage errors over several lines with a usage block; the CLI promises one line, so
-/// keep clap's first line and point at --help. Help and version output go to stdout as usual.
+/// Help and version output go to stdout as usual; every other clap error becomes one line, because
+/// clap's own rendering spans several lines with a usage block.
 fn clap_exit(e: clap::Error) -> ExitCode {
-    use clap::error::ErrorKind;
     match e.kind() {
-        ErrorKind::DisplayHelp
-        | ErrorKind::DisplayVersion
-        | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => {
+        ErrorKind::DisplayHelp | ErrorKind::DisplayVersion => {
             print!("{}", e.render());
-            if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
-                ExitCode::FAILURE
-            } else {
-                ExitCode::SUCCESS
-            }
+            ExitCode::SUCCESS
+        }
+        ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => {
+            print!("{}", e.render());
+            ExitCode::FAILURE
         }
         _ => {
-            // The message is the first paragraph (a heading line plus, for missing arguments,
-            // one indented line per argument); the usage block after the blank line is dropped.
-            let rendered = e.render().to_string();
-            let msg: Vec<&str> = rendered
-                .lines()
-                .map(str::trim)
-                .skip_while(|l| l.is_empty())
-                .take_while(|l| !l.is_empty() && !l.starts_with("Usage:"))
-                .collect();
-            let msg = msg.join(" ");
-            let msg = msg.trim_start_matches("error:").trim();
-            let msg = if msg.is_empty() {
-                "invalid arguments"
-            } else {
-                msg
-            };
-            eprintln!("error: {msg} (see cbem-run --help)");
+            eprintln!("error: {} (see cbem-run --help)", clap_message(&e));
             ExitCode::FAILURE
         }
     }
+}
+
+/// One line from clap's error kind and context (the same words as clap's own first paragraph).
+fn clap_message(e: &clap::Error) -> String {
+    let ctx = |k: ContextKind| e.get(k).map(|v| v.to_string());
+    let arg = ctx(ContextKind::InvalidArg).unwrap_or_default();
+    let value = ctx(ContextKind::InvalidValue).unwrap_or_default();
+    let msg = match e.kind() {
+        ErrorKind::MissingRequiredArgument => {
+            format!("the following required arguments were not provided: {arg}")
+        }
+        ErrorKind::InvalidValue if value.is_empty() => {
+            format!("a value is required for '{arg}' but none was supplied")
+        }
+        ErrorKind::InvalidValue => {
+            let mut m = format!("invalid value '{value}' for '{arg}'");
+            if let Some(valid) = ctx(ContextKind::ValidValue) {
+                m += &format!(" [possible values: {valid}]");
+            }
+            m
+        }
+        ErrorKind::ValueValidation => {
+            let mut m = format!("invalid value '{value}' for '{arg}'");
+            if let Some(source) = std::error::Error::source(e) {
+                m += &format!(": {source}");
+            }
+            m
+        }
+        ErrorKind::UnknownArgument => format!("unexpected argument '{arg}' found"),
+        ErrorKind::InvalidSubcommand => {
+            let sub = ctx(ContextKind::InvalidSubcommand).unwrap_or_default();
+            format!("unrecognized subcommand '{sub}'")
+        }
+        ErrorKind::ArgumentConflict => match ctx(ContextKind::PriorArg) {
+            Some(prior) if prior != arg => {
+                format!("the argument '{arg}' cannot be used with '{prior}'")
+            }
+            _ => format!("the argument '{arg}' cannot be used multiple times"),
+        },
+        ErrorKind::TooManyValues => {
+            format!("unexpected value '{value}' for '{arg}' found; no more were expected")
+        }
+        ErrorKind::MissingSubcommand => {
+            let sub = ctx(ContextKind::InvalidSubcommand).unwrap_or_default();
+            format!("'{sub}' requires a subcommand but one was not provided")
+        }
+        // The remaining kinds carry no context worth quoting; clap's description of the kind
+        // still says what went wrong.
+        kind => kind.as_str().unwrap_or("invalid arguments").to_string(),
+    };
+    if let Some(suggested) = ctx(ContextKind::SuggestedArg) {
+        return format!("{msg}; did you mean '{suggested}'?");
+    }
+    msg
 }

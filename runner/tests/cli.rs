@@ -15,7 +15,7 @@ const H: u32 = 12;
 /// The onnxruntime library, found exactly as the runner finds it. Absent means the checkout was not
 /// set up: fail loudly rather than skip, so a CI without the library cannot pass by accident.
 fn ort_lib() -> PathBuf {
-    match cbem_runner::ortlib::locate(None) {
+    match cbem_runner::ort::locate(None) {
         Ok(l) => l.path,
         Err(e) => panic!("these tests need onnxruntime: {e} (run scripts/setup-ort.sh first)"),
     }

@@ -19,7 +19,7 @@ fn s(p: &Path) -> &str {
 }
 
 fn run(args: &[&str]) -> Output {
-    let lib = cbem_runner::ortlib::locate(None)
+    let lib = cbem_runner::ort::locate(None)
         .unwrap_or_else(|e| panic!("these tests need onnxruntime: {e}"))
         .path;
     let mut all: Vec<&str> = args.to_vec();
@@ -486,7 +486,7 @@ fn scene_stats_make_tiles_agree_with_the_whole_image_on_the_shipped_model() {
     eprintln!(
         "512 px, tile 256, margin {}: scene stats max {max:.2e} mean {mean:.2e} (right view max \
          {rmax:.2e} mean {rmean:.2e}); per-tile stats max {omax:.2e} mean {omean:.2e}",
-        cbem_runner::scene::DEFAULT_MARGIN
+        cbem_runner::infer::DEFAULT_MARGIN
     );
     // Measured (2 threads): max 5.8e-4 / mean 2.1e-5 px left, 3.7e-4 / 2.0e-5 right, against
     // 3.6 / 0.16 px with per-tile statistics. With equal statistics what is left is the part of

@@ -1,7 +1,7 @@
 //! Integer-factor resampling of planes, for running the core graph on upsampled views.
 //!
 //! The core's finest stage works at 1/2 resolution, so on views upsampled by 2 it resolves
-//! depth edges at the input's full resolution (see [`crate::fusion`]). Upsampling is bicubic
+//! depth edges at the input's full resolution (see [`super::fusion`]). Upsampling is bicubic
 //! (Keys' kernel with a = -0.75, pixel centres at half-integers, edges replicated: what OpenCV's
 //! `INTER_CUBIC` does, on which the gain was first measured); downsampling back is the mean of
 //! each factor x factor block, the exact inverse of a box-filtered upsampling and the average of

@@ -11,9 +11,11 @@
 //! pixel), so scenes with large disparities fall back to the base run. Measured in the default
 //! model's card.
 
-use crate::error::{Error, Result};
-use crate::model::{Engine, ViewStats};
-use crate::postfilter::{usable, WeightedMedian};
+use super::lr::{filter_pair, votes_for};
+use super::median::{plane_std, usable, weighted_median_fused, WeightedMedian};
+use super::scaled::{core_scaled, run_scaled};
+use crate::error::{Error, Param, ParamProblem, Result};
+use crate::ort::{Engine, ViewStats};
 use cbem_core::data::raster::Plane;
 
 /// Pixels a candidate's range is shrunk by on each side before the base disparity must lie
@@ -108,7 +110,7 @@ fn spread_inside(d: &[f32], lo: f32, hi: f32) -> bool {
 }
 
 /// Runs `engine` on the pair at each of `scales` and post-filters as `p` says over `region` (None:
-/// everywhere). One scale is a plain run plus [`crate::postfilter::filter_pair`]. With more, each
+/// everywhere). One scale is a plain run plus [`filter_pair`]. With more, each
 /// candidate whose range (shrunk by [`GUARD_PX`]) holds the base run's 1st-99th percentile
 /// disparities runs too and votes where the base disparity lies in that shrunk range; the
 /// weighted median then takes every eligible candidate's votes at once, each weighted by
@@ -125,35 +127,18 @@ pub fn predict(
     threads: usize,
     region: Option<(usize, usize, usize, usize)>,
 ) -> Result<Prediction> {
-    let (&base, extra) = scales
-        .split_first()
-        .ok_or_else(|| Error::Usage("no scale to run the model at".into()))?;
-    let (d0, sigma0) = engine.core_scaled(left, right, stats, base)?;
+    let (&base, extra) = scales.split_first().ok_or(Error::Param {
+        param: Param::Scales,
+        problem: ParamProblem::Empty,
+    })?;
+    let (d0, sigma0) = core_scaled(engine, left, right, stats, base)?;
     let s0 = match engine.cbem_score(left, right, &d0, &sigma0)? {
         Some(q) => q,
         None => sigma0.clone(),
     };
-    let mut cands: Vec<(usize, Plane, Plane, Vec<f32>)> = Vec::new();
-    for &s in extra {
-        let (lo, hi) = engine.range_at(s);
-        let (lo, hi) = (lo + GUARD_PX, hi - GUARD_PX);
-        if !spread_inside(&d0.data, lo, hi) {
-            continue;
-        }
-        let (d, sc) = engine.run_scaled(left, right, stats, s)?;
-        let guard = d0
-            .data
-            .iter()
-            .zip(&d.data)
-            .map(|(&a, &b)| {
-                let inside = |x: f32| usable(x) && x >= lo && x < hi;
-                f32::from(u8::from(inside(a) && inside(b)))
-            })
-            .collect();
-        cands.push((s, d, sc, guard));
-    }
+    let cands = candidates(engine, left, right, stats, extra, &d0)?;
     if cands.is_empty() {
-        let disp = crate::postfilter::filter_pair(
+        let disp = filter_pair(
             engine,
             left,
             right,
@@ -170,32 +155,120 @@ pub fn predict(
             fused: Vec::new(),
         });
     }
-    let fused: Vec<usize> = cands.iter().map(|c| c.0).collect();
+    let fused: Vec<usize> = cands.iter().map(|c| c.scale).collect();
     let region = region.unwrap_or((0, d0.width, 0, d0.height));
-    if p.radius == 0 {
-        let mut disp = d0.clone();
-        let mut best = s0.data.clone();
-        for (_, d, sc, guard) in &cands {
-            for (i, ((&v, &q), &g)) in d.data.iter().zip(&sc.data).zip(guard).enumerate() {
-                let inside = i % d0.width >= region.0
-                    && i % d0.width < region.1
-                    && i / d0.width >= region.2
-                    && i / d0.width < region.3;
-                if inside && g > 0.0 && usable(disp.data[i]) && q < best[i] {
-                    best[i] = q;
-                    disp.data[i] = v;
-                }
+    let disp = if p.radius == 0 {
+        lowest_score(d0, &s0, &cands, region)
+    } else {
+        let base = Candidate {
+            scale: base,
+            disp: d0,
+            score: s0,
+            guard: None,
+        };
+        let mut all = vec![base];
+        all.extend(cands);
+        fuse_median(engine, left, right, stats, &all, p, threads, region)?
+    };
+    let score = rescore(engine, left, right, &disp, sigma0)?;
+    Ok(Prediction { disp, score, fused })
+}
+
+/// One scale's answer in a fusion.
+struct Candidate {
+    scale: usize,
+    disp: Plane,
+    score: Plane,
+    /// 1 where both the base and this candidate's disparity lie well inside its range, else 0;
+    /// None for the base run, which votes everywhere.
+    guard: Option<Vec<f32>>,
+}
+
+/// Runs the scales beyond the base whose shrunk range holds the base run's disparities `d0`.
+fn candidates(
+    engine: &mut Engine,
+    left: &Plane,
+    right: &Plane,
+    stats: Option<(ViewStats, ViewStats)>,
+    extra: &[usize],
+    d0: &Plane,
+) -> Result<Vec<Candidate>> {
+    let mut cands = Vec::new();
+    for &s in extra {
+        let (lo, hi) = engine.range_at(s);
+        let (lo, hi) = (lo + GUARD_PX, hi - GUARD_PX);
+        if !spread_inside(&d0.data, lo, hi) {
+            continue;
+        }
+        let (d, sc) = run_scaled(engine, left, right, stats, s)?;
+        let guard = d0
+            .data
+            .iter()
+            .zip(&d.data)
+            .map(|(&a, &b)| {
+                let inside = |x: f32| usable(x) && x >= lo && x < hi;
+                f32::from(u8::from(inside(a) && inside(b)))
+            })
+            .collect();
+        cands.push(Candidate {
+            scale: s,
+            disp: d,
+            score: sc,
+            guard: Some(guard),
+        });
+    }
+    Ok(cands)
+}
+
+/// Without the filter: each pixel of `region` takes the eligible candidate with the lowest score.
+fn lowest_score(
+    d0: Plane,
+    s0: &Plane,
+    cands: &[Candidate],
+    region: (usize, usize, usize, usize),
+) -> Plane {
+    let mut disp = d0;
+    let mut best = s0.data.clone();
+    let w = disp.width;
+    for c in cands {
+        let guard = c.guard.as_deref().unwrap_or_default();
+        for (i, ((&v, &q), &g)) in c.disp.data.iter().zip(&c.score.data).zip(guard).enumerate() {
+            let inside =
+                i % w >= region.0 && i % w < region.1 && i / w >= region.2 && i / w < region.3;
+            if inside && g > 0.0 && usable(disp.data[i]) && q < best[i] {
+                best[i] = q;
+                disp.data[i] = v;
             }
         }
-        let score = rescore(engine, left, right, &disp, sigma0)?;
-        return Ok(Prediction { disp, score, fused });
     }
-    let mut all = vec![(base, d0, s0, None::<Vec<f32>>)];
-    all.extend(cands.into_iter().map(|(s, d, sc, g)| (s, d, sc, Some(g))));
+    disp
+}
+
+/// With the filter: one weighted median over the votes of every candidate (the base first).
+#[allow(clippy::too_many_arguments)]
+fn fuse_median(
+    engine: &mut Engine,
+    left: &Plane,
+    right: &Plane,
+    stats: Option<(ViewStats, ViewStats)>,
+    all: &[Candidate],
+    p: WeightedMedian,
+    threads: usize,
+    region: (usize, usize, usize, usize),
+) -> Result<Plane> {
     let mut votes = Vec::with_capacity(all.len());
-    for (s, d, sc, guard) in &all {
-        let mut v = crate::postfilter::votes_for(engine, left, right, d, Some(sc), stats, p, *s)?;
-        if let Some(g) = guard {
+    for c in all {
+        let mut v = votes_for(
+            engine,
+            left,
+            right,
+            &c.disp,
+            Some(&c.score),
+            stats,
+            p,
+            c.scale,
+        )?;
+        if let Some(g) = &c.guard {
             v = Some(match v {
                 None => g.clone(),
                 Some(v) => v.iter().zip(g).map(|(a, b)| a * b).collect(),
@@ -203,17 +276,15 @@ pub fn predict(
         }
         votes.push(v);
     }
-    let guide_std = stats.map_or_else(|| crate::postfilter::plane_std(left), |(a, _)| a.std);
+    let guide_std = stats.map_or_else(|| plane_std(left), |(a, _)| a.std);
     let list: Vec<(&Plane, Option<&[f32]>)> = all
         .iter()
         .zip(&votes)
-        .map(|((_, d, _, _), v)| (d, v.as_deref()))
+        .map(|(c, v)| (&c.disp, v.as_deref()))
         .collect();
-    let disp = crate::postfilter::weighted_median_fused(&list, left, p, guide_std, threads, region);
-    drop(list);
-    drop(all);
-    let score = rescore(engine, left, right, &disp, sigma0)?;
-    Ok(Prediction { disp, score, fused })
+    Ok(weighted_median_fused(
+        &list, left, p, guide_std, threads, region,
+    ))
 }
 
 /// CBEM's score of the fused disparity with the base run's sigma (the core's sigma where the
@@ -235,7 +306,7 @@ fn rescore(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cbem_core::data::raster::INVALID_DISP;
+    use cbem_core::contract::INVALID_DISP;
 
     #[test]
     fn scale_lists_parse_and_resolve() {

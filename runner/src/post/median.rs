@@ -7,7 +7,9 @@
 //! (Ma et al., "Constant time weighted median filtering for stereo matching", ICCV 2013). Its
 //! effect is measured in the default model's card.
 
-use cbem_core::data::raster::{Plane, INVALID_DISP};
+use crate::error::{Error, Param, ParamProblem, Result};
+use cbem_core::contract::INVALID_DISP;
+use cbem_core::data::raster::Plane;
 
 /// Parameters of the weighted-median post-filter.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -35,6 +37,33 @@ impl WeightedMedian {
         lr_support: false,
         score_votes: true,
     };
+
+    /// The largest supported radius: the window's votes are gathered per pixel, so the cost
+    /// grows with the radius squared.
+    pub const MAX_RADIUS: usize = 64;
+
+    /// The parameters, checked: a positive finite sigma, a radius up to [`Self::MAX_RADIUS`],
+    /// and left-right support only with the filter on.
+    pub fn validate(self) -> Result<Self> {
+        let bad = |param, problem| Err(Error::Param { param, problem });
+        if !(self.sigma_rel.is_finite() && self.sigma_rel > 0.0) {
+            return bad(
+                Param::FilterSigma,
+                ParamProblem::NotPositive(self.sigma_rel),
+            );
+        }
+        if self.radius > Self::MAX_RADIUS {
+            let problem = ParamProblem::AboveMax {
+                got: self.radius,
+                max: Self::MAX_RADIUS,
+            };
+            return bad(Param::FilterRadius, problem);
+        }
+        if self.lr_support && self.radius == 0 {
+            return bad(Param::LrSupport, ParamProblem::NeedsFilter);
+        }
+        Ok(self)
+    }
 
     /// Context a tile needs around its interior for the filter to give whole-image results.
     pub fn halo(&self) -> usize {
@@ -83,7 +112,7 @@ pub fn score_votes(score: &[f32]) -> Vec<f32> {
 const LUT: usize = 1024;
 
 /// Whether a disparity value is usable: finite and not the invalid marker.
-pub(crate) fn usable(v: f32) -> bool {
+pub fn usable(v: f32) -> bool {
     v.is_finite() && v != INVALID_DISP
 }
 
@@ -197,30 +226,8 @@ pub fn weighted_median_fused(
                     for yy in (y - r).max(0)..=(y + r).min(h as isize - 1) {
                         let row = yy as usize * w;
                         let grow = &guide.data[row + xa..=row + xb];
-                        for (cand, votes) in cands {
-                            let drow = &cand.data[row + xa..=row + xb];
-                            match votes {
-                                None => {
-                                    for (&v, &g) in drow.iter().zip(grow) {
-                                        let wt = weight(g - g0);
-                                        if wt > 0.0 && ok(v) {
-                                            buf.push((v, wt));
-                                            total += wt;
-                                        }
-                                    }
-                                }
-                                Some(sup) => {
-                                    let srow = &sup[row + xa..=row + xb];
-                                    for ((&v, &g), &m) in drow.iter().zip(grow).zip(srow) {
-                                        let wt = weight(g - g0) * m;
-                                        if wt > 0.0 && ok(v) {
-                                            buf.push((v, wt));
-                                            total += wt;
-                                        }
-                                    }
-                                }
-                            }
-                        }
+                        let window = (row, xa, xb, g0);
+                        gather_row(cands, grow, window, weight, &mut buf, &mut total);
                     }
                     *o = select_weighted(&mut buf, 0.5 * total).unwrap_or(c);
                 }
@@ -228,6 +235,43 @@ pub fn weighted_median_fused(
         }
     });
     Plane::new(w, h, out)
+}
+
+/// Pushes every candidate's (value, weight) over one window row onto `buf` and adds the weights
+/// to `total` (one running sum, in the same order as ever, so results stay bit-identical).
+/// `window` = (row start, first and last column, the centre's guide value).
+fn gather_row(
+    cands: &[(&Plane, Option<&[f32]>)],
+    grow: &[f32],
+    (row, xa, xb, g0): (usize, usize, usize, f32),
+    weight: &impl Fn(f32) -> f32,
+    buf: &mut Vec<(f32, f32)>,
+    total: &mut f32,
+) {
+    for (cand, votes) in cands {
+        let drow = &cand.data[row + xa..=row + xb];
+        match votes {
+            None => {
+                for (&v, &g) in drow.iter().zip(grow) {
+                    let wt = weight(g - g0);
+                    if wt > 0.0 && usable(v) {
+                        buf.push((v, wt));
+                        *total += wt;
+                    }
+                }
+            }
+            Some(sup) => {
+                let srow = &sup[row + xa..=row + xb];
+                for ((&v, &g), &m) in drow.iter().zip(grow).zip(srow) {
+                    let wt = weight(g - g0) * m;
+                    if wt > 0.0 && usable(v) {
+                        buf.push((v, wt));
+                        *total += wt;
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// The smallest value whose cumulative weight (values ascending) reaches `target`: a weighted
@@ -276,86 +320,6 @@ fn select_weighted(buf: &mut [(f32, f32)], mut target: f32) -> Option<f32> {
         }
     }
     s.last().map(|p| p.0)
-}
-
-/// Post-filters the left disparity `disp` of the pair (`left`, `right`) as `p` says, over
-/// `region` (None: everywhere). With `p.lr_support` it first runs `engine` on the mirrored,
-/// swapped pair (with the swapped `stats`) for the right view's disparity and lets only the
-/// left-right consistent pixels vote. With `p.score_votes` and a CBEM `score` (same size as
-/// `disp`), votes are weighted by 1 - score. `stats` also gives the guide's scale (the left
-/// std); without it the left view's own std is used.
-#[allow(clippy::too_many_arguments)]
-pub fn filter_pair(
-    engine: &mut crate::model::Engine,
-    left: &Plane,
-    right: &Plane,
-    disp: Plane,
-    score: Option<&Plane>,
-    stats: Option<(crate::model::ViewStats, crate::model::ViewStats)>,
-    p: WeightedMedian,
-    threads: usize,
-    region: Option<(usize, usize, usize, usize)>,
-) -> crate::Result<Plane> {
-    if p.radius == 0 {
-        return Ok(disp);
-    }
-    let guide_std = stats.map_or_else(|| plane_std(left), |(a, _)| a.std);
-    let votes = votes_for(engine, left, right, &disp, score, stats, p, 1)?;
-    let region = region.unwrap_or((0, disp.width, 0, disp.height));
-    Ok(weighted_median_in(
-        &disp,
-        left,
-        p,
-        guide_std,
-        threads,
-        region,
-        votes.as_deref(),
-    ))
-}
-
-/// The vote factors `p` asks for on `disp` (the core's answer at input `scale`): with
-/// `p.lr_support` its left-right check against the mirrored, swapped pair run at the same scale,
-/// times 1 - `score` with `p.score_votes` and a score; None when neither applies.
-#[allow(clippy::too_many_arguments)]
-pub fn votes_for(
-    engine: &mut crate::model::Engine,
-    left: &Plane,
-    right: &Plane,
-    disp: &Plane,
-    score: Option<&Plane>,
-    stats: Option<(crate::model::ViewStats, crate::model::ViewStats)>,
-    p: WeightedMedian,
-    scale: usize,
-) -> crate::Result<Option<Vec<f32>>> {
-    let mut votes: Option<Vec<f32>> = None;
-    if p.lr_support {
-        let (dr, _) = engine.run_scaled(
-            &flip_x(right),
-            &flip_x(left),
-            stats.map(|(a, b)| (b, a)),
-            scale,
-        )?;
-        // flipped back it is the right view's disparity with the left view's sign
-        let mask = crate::scene::lr_check(&disp.data, &flip_x(&dr).data, disp.width);
-        votes = Some(mask.into_iter().map(f32::from).collect());
-    }
-    if let Some(s) = score.filter(|_| p.score_votes) {
-        let sv = score_votes(&s.data);
-        votes = Some(match votes {
-            None => sv,
-            Some(v) => v.iter().zip(&sv).map(|(a, b)| a * b).collect(),
-        });
-    }
-    Ok(votes)
-}
-
-/// A plane mirrored left to right.
-pub fn flip_x(p: &Plane) -> Plane {
-    let mut d = Vec::with_capacity(p.data.len());
-    for row in p.data.chunks_exact(p.width.max(1)) {
-        d.extend(row.iter().rev());
-    }
-    Plane::new(p.width, p.height, d)
 }
 
 /// Standard deviation of a plane's finite values (the guide scale of one whole image).

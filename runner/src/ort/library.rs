@@ -4,7 +4,7 @@
 //! locates the file itself, checks that it exists, and only then hands it to `ort::init_from`, which
 //! reports a bad file as an ordinary error.
 
-use crate::error::{Error, Result};
+use crate::error::{Error, LibOrigin, Result};
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 
@@ -25,11 +25,11 @@ pub fn library_file_name() -> String {
 }
 
 /// Where a located library path came from; explicit sources never fall back to the defaults, so that
-/// a typo in `--ort-lib` is reported instead of silently running another library.
+/// a typo in an explicit path is reported instead of silently running another library.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LibSource {
-    /// `--ort-lib PATH`.
-    Flag,
+    /// A path the caller named (the CLI's `--ort-lib`).
+    Explicit,
     /// The `ORT_DYLIB_PATH` environment variable.
     Env,
     /// The project-local `.ort/` folder.
@@ -39,10 +39,10 @@ pub enum LibSource {
 }
 
 impl LibSource {
-    /// Short human-readable name used in messages.
+    /// Short human-readable name for reports.
     pub fn describe(self) -> &'static str {
         match self {
-            LibSource::Flag => "--ort-lib",
+            LibSource::Explicit => "explicit path",
             LibSource::Env => ENV_VAR,
             LibSource::Project => "project .ort/",
             LibSource::ExeDir => "executable folder",
@@ -59,27 +59,27 @@ pub struct Located {
     pub source: LibSource,
 }
 
-/// Locates the library in the documented order: `flag`, `ORT_DYLIB_PATH`, the project's `.ort/`,
-/// then next to the executable.
-pub fn locate(flag: Option<&Path>) -> Result<Located> {
+/// Locates the library in the documented order: the `explicit` path, `ORT_DYLIB_PATH`, the
+/// project's `.ort/`, then next to the executable.
+pub fn locate(explicit: Option<&Path>) -> Result<Located> {
     let exe_dir = std::env::current_exe()
         .ok()
         .and_then(|p| p.parent().map(Path::to_path_buf));
-    locate_with(flag, std::env::var_os(ENV_VAR), exe_dir.as_deref())
+    locate_with(explicit, std::env::var_os(ENV_VAR), exe_dir.as_deref())
 }
 
 /// [`locate`] with the environment and executable folder passed in, so the search order can be
 /// tested without touching the process environment.
 pub fn locate_with(
-    flag: Option<&Path>,
+    explicit: Option<&Path>,
     env: Option<OsString>,
     exe_dir: Option<&Path>,
 ) -> Result<Located> {
-    if let Some(p) = flag {
-        return explicit(p, LibSource::Flag);
+    if let Some(p) = explicit {
+        return named(p, LibSource::Explicit);
     }
     if let Some(v) = env.filter(|v| !v.is_empty()) {
-        return explicit(Path::new(&v), LibSource::Env);
+        return named(Path::new(&v), LibSource::Env);
     }
     let name = library_file_name();
     let mut candidates = vec![(Path::new(PROJECT_ORT_DIR).join(&name), LibSource::Project)];
@@ -94,17 +94,13 @@ pub fn locate_with(
             });
         }
     }
-    let searched = candidates
-        .iter()
-        .map(|(p, _)| normalise(p).display().to_string())
-        .collect::<Vec<_>>()
-        .join(", ");
     Err(Error::OrtNotFound {
-        searched: format!("--ort-lib, {ENV_VAR}, {searched}"),
+        env_var: ENV_VAR,
+        searched: candidates.iter().map(|(p, _)| normalise(p)).collect(),
     })
 }
 
-fn explicit(path: &Path, source: LibSource) -> Result<Located> {
+fn named(path: &Path, source: LibSource) -> Result<Located> {
     if path.is_file() {
         Ok(Located {
             path: absolute(path),
@@ -113,7 +109,10 @@ fn explicit(path: &Path, source: LibSource) -> Result<Located> {
     } else {
         Err(Error::OrtMissing {
             path: path.to_path_buf(),
-            origin: source.describe(),
+            origin: match source {
+                LibSource::Env => LibOrigin::EnvVar(ENV_VAR),
+                _ => LibOrigin::Explicit,
+            },
         })
     }
 }
@@ -161,7 +160,7 @@ pub fn init(lib: &Located) -> Result<ort::environment::Environment> {
 
 fn load_error(path: &Path, e: ort::LoadDynamicError) -> Error {
     use ort::LoadDynamicError as L;
-    let msg = match e {
+    let reason = match e {
         L::Dlopen { error, .. } => {
             // libloading's own Display is just "dlopen failed"; the reason is in its source.
             let why = std::error::Error::source(&error)
@@ -181,7 +180,7 @@ fn load_error(path: &Path, e: ort::LoadDynamicError) -> Error {
     };
     Error::OrtLoad {
         path: path.to_path_buf(),
-        msg,
+        reason,
     }
 }
 
@@ -195,9 +194,9 @@ mod tests {
         let lib = dir.path().join("libx.so");
         std::fs::write(&lib, b"x").unwrap();
         let got = locate_with(Some(&lib), Some("/elsewhere".into()), None).unwrap();
-        assert_eq!(got.source, LibSource::Flag);
+        assert_eq!(got.source, LibSource::Explicit);
         let err = locate_with(Some(Path::new("/nonexistent/lib.so")), None, None).unwrap_err();
-        assert!(err.to_string().contains("--ort-lib"), "{err}");
+        assert!(err.to_string().contains("explicit path"), "{err}");
         assert!(err.to_string().contains("setup-ort.sh"), "{err}");
     }
 

@@ -10,7 +10,7 @@
 //! window is clipped, the whole-image run sees the same image border, so clipping keeps the
 //! result equal to whole-image inference up to the effects of the graph's per-input
 //! standardisation. Graphs with the `left_stats`/`right_stats` inputs are fed whole-scene
-//! statistics when tiling ([`crate::scene`]), which removes that effect: on the shipped tiny
+//! statistics when tiling ([`super::run`]), which removes that effect: on the shipped tiny
 //! model, 1024 px, 256 px tiles, max 1.3e-2 / mean 4e-4 px instead of 3.1 / 0.07 px.
 
 use crate::error::Result;
@@ -188,7 +188,7 @@ pub type Interior = (usize, usize, usize, usize);
 /// Each tile reads only its own window of both views ([`Plan::window_cols`] x
 /// [`Plan::context_rows`]), so memory is a few tiles whatever the scene's size. The right view
 /// is shifted by `shift` pixels before the model sees it (the runtime disparity range, see
-/// [`crate::scene`]) and `shift` is added to the returned disparity.
+/// [`super::job::resolve_range`]) and `shift` is added to the returned disparity.
 pub fn run_band<L, R, F, P>(
     plan: &Plan,
     left: &mut L,

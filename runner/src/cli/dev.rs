@@ -3,8 +3,8 @@
 //! model's empirical receptive field that the default margin is derived from.
 
 use crate::error::{Error, Result};
-use crate::model::Engine;
-use crate::ortlib;
+use crate::ort::{self, Engine};
+use cbem_core::contract::INVALID_DISP;
 use cbem_core::data::raster::Plane;
 use cbem_core::io::stream::{SampleType, Source, StripWriter, TileWriter};
 use clap::{Args, Subcommand};
@@ -148,7 +148,9 @@ fn diff(a: &DiffArgs) -> Result<serde_json::Value> {
     let mut x = Source::open(&a.a)?;
     let mut y = Source::open(&a.b)?;
     if (x.width, x.height) != (y.width, y.height) {
-        return Err(Error::Usage("the two disparity maps differ in size".into()));
+        return Err(Error::Mismatch(
+            "the two disparity maps differ in size".into(),
+        ));
     }
     let (w, h, b) = (x.width, x.height, a.border);
     let (mut max, mut sum, mut n, mut over1) = (0.0f64, 0.0f64, 0u64, 0u64);
@@ -161,7 +163,7 @@ fn diff(a: &DiffArgs) -> Result<serde_json::Value> {
             for c in b..w - b {
                 let (u, v) = (p.data[r * w + c], q.data[r * w + c]);
                 bitwise += u64::from(u.to_bits() != v.to_bits());
-                if u == -999.0 || v == -999.0 {
+                if u == INVALID_DISP || v == INVALID_DISP {
                     continue;
                 }
                 let d = f64::from((u - v).abs());
@@ -187,8 +189,8 @@ fn receptive(
     ort_lib: Option<&Path>,
     threads: usize,
 ) -> Result<serde_json::Value> {
-    let lib = ortlib::locate(ort_lib)?;
-    let env = ortlib::init(&lib)?;
+    let lib = ort::locate(ort_lib)?;
+    let env = ort::init(&lib)?;
     let mut engine = Engine::load(&env, &a.model, threads)?;
     let crop = |p: &Path| -> Result<Plane> {
         let mut s = Source::open(p)?;

@@ -1,0 +1,289 @@
+//! One loaded model: its manifest and the onnxruntime sessions on its core and CBEM graphs.
+
+use super::contract::{check_cbem, check_core};
+use super::folder::check_sha;
+use crate::error::{Error, Result};
+use cbem_core::contract::{CBEM_OUTPUT, CORE_OUTPUTS, STATS_INPUTS};
+use cbem_core::data::raster::Plane;
+use cbem_core::manifest::Manifest;
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::Session;
+use ort::value::TensorRef;
+use std::path::{Path, PathBuf};
+
+/// Whole-view intensity statistics that replace a view's own in the graph's standardisation.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ViewStats {
+    /// Mean intensity.
+    pub mean: f32,
+    /// Standard deviation (population, like the graph's).
+    pub std: f32,
+}
+
+/// One loaded model: its manifest and an onnxruntime session on its core graph, built once and
+/// reused for every pair because session creation (graph optimisation) dominates small runs.
+pub struct Engine {
+    dir: PathBuf,
+    manifest: Manifest,
+    session: Session,
+    has_stats: bool,
+    cbem: Option<Session>,
+}
+
+/// One onnxruntime session with the runner's settings: full graph optimisation, `threads`
+/// intra-op threads, one inter-op thread.
+fn build_session(
+    env: &ort::environment::Environment,
+    dir: &Path,
+    file: &Path,
+    name: &str,
+    threads: usize,
+) -> Result<Session> {
+    let ctx = || format!("model {}: building the onnxruntime session", dir.display());
+    Session::builder(env)
+        .and_then(|b| {
+            b.with_optimization_level(GraphOptimizationLevel::Level3)
+                .map_err(ort::Error::<()>::from)
+        })
+        .and_then(|b| {
+            b.with_intra_threads(threads)
+                .map_err(ort::Error::<()>::from)
+        })
+        .and_then(|b| b.with_inter_threads(1).map_err(ort::Error::<()>::from))
+        .map_err(|e| Error::ort(ctx(), e))?
+        .commit_from_file(file)
+        .map_err(|e| Error::ort(format!("model {}: loading {name}", dir.display()), e))
+}
+
+/// A plane as the [1, 1, H, W] tensor the graphs take.
+fn tensor<'a>(p: &'a Plane, shape: [usize; 4], what: &str) -> Result<TensorRef<'a, f32>> {
+    TensorRef::from_array_view((shape, p.data.as_slice()))
+        .map_err(|e| Error::ort(format!("preparing {what}"), e))
+}
+
+impl Engine {
+    /// Reads `dir/model.json`, checks the listed files' sha256, builds the session with `threads`
+    /// intra-op threads and full graph optimisation, and checks the graph against the contract.
+    pub fn load(env: &ort::environment::Environment, dir: &Path, threads: usize) -> Result<Self> {
+        if !dir.is_dir() {
+            return Err(Error::model(dir, "folder does not exist"));
+        }
+        // The manifest's own errors already name the folder or file concerned.
+        let manifest = Manifest::load(dir)?;
+        // Only the graphs are hashed: they are the files the runner reads, and the candle
+        // weights that `Manifest::verify` would also hash can be hundreds of MB.
+        let core = check_sha(dir, &manifest.core)?;
+        let session = build_session(env, dir, &core, &manifest.core.file, threads)?;
+        let has_stats = check_core(dir, &session)?;
+        let cbem = match &manifest.cbem {
+            None => None,
+            Some(entry) => {
+                let file = check_sha(dir, entry)?;
+                let cb = build_session(env, dir, &file, &entry.file, threads)?;
+                check_cbem(dir, &cb)?;
+                Some(cb)
+            }
+        };
+        Ok(Engine {
+            dir: dir.to_path_buf(),
+            manifest,
+            session,
+            has_stats,
+            cbem,
+        })
+    }
+
+    /// Whether the model has a CBEM graph, so the error score is CBEM's rather than sigma.
+    pub fn has_cbem(&self) -> bool {
+        self.cbem.is_some()
+    }
+
+    /// Whether the graph takes [`STATS_INPUTS`], i.e. whether the stats of [`Engine::core`] can
+    /// replace the per-image standardisation statistics.
+    pub fn has_stats(&self) -> bool {
+        self.has_stats
+    }
+
+    /// The model's manifest.
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// The model folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The disparity range [min, max) in input pixels the core can answer on views upsampled by
+    /// `scale` (its manifest range / `scale`).
+    pub fn range_at(&self, scale: usize) -> (f32, f32) {
+        let r = self.manifest.disparity_range;
+        let s = scale.max(1) as f32;
+        (r.min / s, r.max / s)
+    }
+
+    /// Runs the core and (if present) the CBEM graph on one pair of intensity planes and returns
+    /// (disparity, error score), both the size of the input, disparity signed in pixels of the
+    /// left view. The score is CBEM's probability of an error > 1 px when the model has a CBEM
+    /// graph (see [`Engine::has_cbem`]), else the core's sigma in pixels.
+    pub fn run(&mut self, left: &Plane, right: &Plane) -> Result<(Plane, Plane)> {
+        let (disparity, sigma) = self.core(left, right, None)?;
+        match self.cbem_score(left, right, &disparity, &sigma)? {
+            Some(score) => Ok((disparity, score)),
+            None => Ok((disparity, sigma)),
+        }
+    }
+
+    /// Fails unless `left` and `right` are a pair the core accepts: the same size, at least the
+    /// model's minimum, data matching the size.
+    pub fn check_pair(&self, left: &Plane, right: &Plane) -> Result<()> {
+        if (left.width, left.height) != (right.width, right.height) {
+            return Err(cbem_core::Error::SizeMismatch {
+                what: "left and right views".into(),
+                a_w: left.width,
+                a_h: left.height,
+                b_w: right.width,
+                b_h: right.height,
+            }
+            .into());
+        }
+        let (w, h) = (left.width, left.height);
+        let min = self.manifest.min_size;
+        if w < min || h < min {
+            return Err(Error::InputTooSmall {
+                width: w,
+                height: h,
+                model: self.dir.clone(),
+                min,
+            });
+        }
+        if left.data.len() != w * h || right.data.len() != w * h {
+            return Err(Error::Mismatch(format!(
+                "plane data does not match its {w}x{h} size"
+            )));
+        }
+        Ok(())
+    }
+
+    /// The core graph's (disparity, sigma) for the pair, without CBEM. `stats` replaces the
+    /// views' own standardisation statistics, fed as (mean, std, 1); `None`, or a graph without
+    /// [`STATS_INPUTS`] (see [`Engine::has_stats`]), leaves each plane's own.
+    pub fn core(
+        &mut self,
+        left: &Plane,
+        right: &Plane,
+        stats: Option<(ViewStats, ViewStats)>,
+    ) -> Result<(Plane, Plane)> {
+        self.check_pair(left, right)?;
+        let (w, h) = (left.width, left.height);
+        let shape = [1usize, 1, h, w];
+        let lt = tensor(left, shape, "the left input")?;
+        let rt = tensor(right, shape, "the right input")?;
+        let stats = stats
+            .filter(|_| self.has_stats)
+            .map(|(l, r)| [[l.mean, l.std, 1.0], [r.mean, r.std, 1.0]]);
+        let mut inputs = ort::inputs!["left" => lt, "right" => rt];
+        if let Some(st) = &stats {
+            for (name, v) in STATS_INPUTS.iter().zip(st) {
+                let t = TensorRef::from_array_view(([1usize, 3], v.as_slice()))
+                    .map_err(|e| Error::ort(format!("preparing input {name:?}"), e))?;
+                inputs.push(((*name).into(), t.into()));
+            }
+        }
+        let dir = self.dir.clone();
+        let outputs = self.session.run(inputs).map_err(|e| {
+            Error::ort(
+                format!("model {}: running the core graph on {w}x{h}", dir.display()),
+                e,
+            )
+        })?;
+        let extract = |name: &str| -> Result<Plane> {
+            let value = outputs
+                .get(name)
+                .ok_or_else(|| Error::model(&dir, format!("graph returned no output {name:?}")))?;
+            let arr = value.try_extract_array::<f32>().map_err(|e| {
+                Error::ort(
+                    format!("model {}: reading output {name:?}", dir.display()),
+                    e,
+                )
+            })?;
+            if arr.shape() != shape {
+                return Err(Error::model(
+                    &dir,
+                    format!(
+                        "output {name:?} has shape {:?}, the contract wants {shape:?}",
+                        arr.shape()
+                    ),
+                ));
+            }
+            Ok(Plane {
+                width: w,
+                height: h,
+                data: arr.iter().copied().collect(),
+            })
+        };
+        Ok((extract(CORE_OUTPUTS[0])?, extract(CORE_OUTPUTS[1])?))
+    }
+
+    /// CBEM's score of `disparity` (with the core's `sigma`) for the pair, all at the input's
+    /// size; None for a model without a CBEM graph. Run apart from the core, it also scores a
+    /// disparity the runner changed after the core, such as a fused one.
+    pub fn cbem_score(
+        &mut self,
+        left: &Plane,
+        right: &Plane,
+        disparity: &Plane,
+        sigma: &Plane,
+    ) -> Result<Option<Plane>> {
+        let (w, h) = (left.width, left.height);
+        for p in [right, disparity, sigma] {
+            if (p.width, p.height) != (w, h) || p.data.len() != w * h {
+                return Err(Error::Mismatch(format!(
+                    "CBEM inputs must all be {w}x{h}, got a {}x{} plane",
+                    p.width, p.height
+                )));
+            }
+        }
+        let shape = [1usize, 1, h, w];
+        let dir = self.dir.clone();
+        let Some(cb) = self.cbem.as_mut() else {
+            return Ok(None);
+        };
+        let what = "a CBEM input";
+        let inputs = ort::inputs![
+            "left" => tensor(left, shape, what)?,
+            "right" => tensor(right, shape, what)?,
+            "disparity" => tensor(disparity, shape, what)?,
+            "sigma" => tensor(sigma, shape, what)?,
+        ];
+        let out = cb.run(inputs).map_err(|e| {
+            Error::ort(
+                format!("model {}: running the CBEM graph on {w}x{h}", dir.display()),
+                e,
+            )
+        })?;
+        let value = out
+            .get(CBEM_OUTPUT)
+            .ok_or_else(|| Error::model(&dir, "CBEM graph returned no output \"score\""))?;
+        let arr = value.try_extract_array::<f32>().map_err(|e| {
+            Error::ort(
+                format!("model {}: reading the CBEM score", dir.display()),
+                e,
+            )
+        })?;
+        if arr.shape() != shape {
+            return Err(Error::model(
+                &dir,
+                format!(
+                    "CBEM score has shape {:?}, the contract wants {shape:?}",
+                    arr.shape()
+                ),
+            ));
+        }
+        Ok(Some(Plane {
+            width: w,
+            height: h,
+            data: arr.iter().copied().collect(),
+        }))
+    }
+}

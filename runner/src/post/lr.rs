@@ -1,0 +1,117 @@
+//! Left-right consistency: the check itself, and the post-filter's votes and runs that rest on it.
+
+use super::median::{plane_std, score_votes, weighted_median_in, WeightedMedian};
+use super::scaled::run_scaled;
+use crate::error::Result;
+use crate::ort::{Engine, ViewStats};
+use cbem_core::contract::INVALID_DISP;
+use cbem_core::data::raster::Plane;
+
+/// Left-right consistency: 1 where the right view's disparity at the matched pixel agrees within
+/// 1 px. `right_same_sign` is the right-view disparity in the left view's sign (x_l = x_r + d).
+pub fn lr_check(left: &[f32], right_same_sign: &[f32], width: usize) -> Vec<u8> {
+    let mut mask = vec![0u8; left.len()];
+    for (i, &d) in left.iter().enumerate() {
+        if d == INVALID_DISP || !d.is_finite() {
+            continue;
+        }
+        let (x, row) = (i % width, i - i % width);
+        let xr = (x as f32 - d).round();
+        if xr < 0.0 || xr >= width as f32 {
+            continue;
+        }
+        let dr = right_same_sign[row + xr as usize];
+        if dr != INVALID_DISP && (d - dr).abs() <= 1.0 {
+            mask[i] = 1;
+        }
+    }
+    mask
+}
+
+/// Post-filters the left disparity `disp` of the pair (`left`, `right`) as `p` says, over
+/// `region` (None: everywhere). With `p.lr_support` it first runs `engine` on the mirrored,
+/// swapped pair (with the swapped `stats`) for the right view's disparity and lets only the
+/// left-right consistent pixels vote. With `p.score_votes` and a CBEM `score` (same size as
+/// `disp`), votes are weighted by 1 - score. `stats` also gives the guide's scale (the left
+/// std); without it the left view's own std is used.
+#[allow(clippy::too_many_arguments)]
+pub fn filter_pair(
+    engine: &mut Engine,
+    left: &Plane,
+    right: &Plane,
+    disp: Plane,
+    score: Option<&Plane>,
+    stats: Option<(ViewStats, ViewStats)>,
+    p: WeightedMedian,
+    threads: usize,
+    region: Option<(usize, usize, usize, usize)>,
+) -> Result<Plane> {
+    if p.radius == 0 {
+        return Ok(disp);
+    }
+    let guide_std = stats.map_or_else(|| plane_std(left), |(a, _)| a.std);
+    let votes = votes_for(engine, left, right, &disp, score, stats, p, 1)?;
+    let region = region.unwrap_or((0, disp.width, 0, disp.height));
+    Ok(weighted_median_in(
+        &disp,
+        left,
+        p,
+        guide_std,
+        threads,
+        region,
+        votes.as_deref(),
+    ))
+}
+
+/// The vote factors `p` asks for on `disp` (the core's answer at input `scale`): with
+/// `p.lr_support` its left-right check against the mirrored, swapped pair run at the same scale,
+/// times 1 - `score` with `p.score_votes` and a score; None when neither applies.
+#[allow(clippy::too_many_arguments)]
+pub fn votes_for(
+    engine: &mut Engine,
+    left: &Plane,
+    right: &Plane,
+    disp: &Plane,
+    score: Option<&Plane>,
+    stats: Option<(ViewStats, ViewStats)>,
+    p: WeightedMedian,
+    scale: usize,
+) -> Result<Option<Vec<f32>>> {
+    let mut votes: Option<Vec<f32>> = None;
+    if p.lr_support {
+        let (dr, _) = run_scaled(
+            engine,
+            &right.flip_x(),
+            &left.flip_x(),
+            stats.map(|(a, b)| (b, a)),
+            scale,
+        )?;
+        // flipped back it is the right view's disparity with the left view's sign
+        let mask = lr_check(&disp.data, &dr.flip_x().data, disp.width);
+        votes = Some(mask.into_iter().map(f32::from).collect());
+    }
+    if let Some(s) = score.filter(|_| p.score_votes) {
+        let sv = score_votes(&s.data);
+        votes = Some(match votes {
+            None => sv,
+            Some(v) => v.iter().zip(&sv).map(|(a, b)| a * b).collect(),
+        });
+    }
+    Ok(votes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lr_check_accepts_agreement_and_rejects_the_rest() {
+        let w = 6;
+        let left = vec![2.0, 2.0, 2.0, 2.0, INVALID_DISP, 2.0];
+        let mut right = vec![2.0; w];
+        right[3] = 5.0; // left x = 5 maps to right x = 3, which disagrees
+        let m = lr_check(&left, &right, w);
+        // x = 0, 1 map outside the image; x = 4 is invalid.
+        assert_eq!(m, vec![0, 0, 1, 1, 0, 0]);
+    }
+}
