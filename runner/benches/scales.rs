@@ -7,8 +7,8 @@
 //! images (one tile), so the time is the model's and the filter's, without tiling overhead; peak
 //! memory per setting is in `cbem-run --json infer` (`peak_rss_mib`), one process each.
 
-use cbem_core::data::synth::{domain, generate_pair};
 use cbem_core::metrics::{median, DispStats};
+use cbem_core::synth::{domain, generate_pair};
 use cbem_runner::ort::Engine;
 use cbem_runner::post::fusion::{predict, ScaleChoice};
 use cbem_runner::post::WeightedMedian;

@@ -1,7 +1,9 @@
 //! Colour previews of disparity maps.
 
 use crate::error::Result;
-use cbem_core::data::raster::{colorize, write_png_rgb, Plane};
+use cbem_core::io::write_png_rgb;
+use cbem_core::plane::Plane;
+use cbem_core::viz::colorize;
 use std::path::Path;
 
 /// Height of the legend strip for an image of `height` rows: visible on small tiles, not dominant on

@@ -3,7 +3,8 @@
 //! failure mode, each asserting a single helpful `error:` line, exit code 1, no panic, and no output
 //! file left behind.
 
-use cbem_core::data::raster::{read_disparity, read_raster, write_raster_tiff, GeoTags};
+use cbem_core::io::tiff::{write_raster_tiff, GeoTags};
+use cbem_core::io::{read_disparity, read_raster};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -521,12 +522,12 @@ fn write_dataset(root: &Path) {
                 .map(|i| if i < n / 2 { 4.0 } else { -999.0 })
                 .collect(),
         };
-        let gt = cbem_core::data::raster::Plane {
+        let gt = cbem_core::plane::Plane {
             width: W as usize,
             height: H as usize,
             data,
         };
-        cbem_core::data::raster::write_disparity_tiff(
+        cbem_core::io::tiff::write_disparity_tiff(
             &root.join("disp").join(format!("{name}.tif")),
             &gt,
             None,

@@ -3,8 +3,9 @@
 //! a tiled run must reproduce the per-pixel sigma exactly (any misplaced tile shows), and the
 //! disparity reveals the runtime-range shift.
 
-use cbem_core::data::raster::{read_disparity, read_raster, GeoTags};
-use cbem_core::io::stream::{SampleType, StripWriter};
+use cbem_core::io::tiff::GeoTags;
+use cbem_core::io::tiff::{SampleType, StripWriter};
+use cbem_core::io::{read_disparity, read_raster};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -385,9 +386,9 @@ fn eval_report_has_score_quality_per_image_and_pooled() {
         let gt: Vec<f32> = (0..w * h)
             .map(|i| if i % w < w / 2 { 2.5 } else { 6.0 })
             .collect();
-        cbem_core::data::raster::write_disparity_tiff(
+        cbem_core::io::tiff::write_disparity_tiff(
             &data.join("disp").join(format!("{name}.tif")),
-            &cbem_core::data::raster::Plane::new(w, h, gt),
+            &cbem_core::plane::Plane::new(w, h, gt),
             Some(&GeoTags::default()),
         )
         .unwrap();
@@ -439,12 +440,12 @@ fn abs_diff(a: &[f32], b: &[f32]) -> (f32, f64) {
 #[test]
 fn scene_stats_make_tiles_agree_with_the_whole_image_on_the_shipped_model() {
     let dir = tempfile::tempdir().unwrap();
-    let mut cfg = cbem_core::data::synth::domain("city-a").unwrap();
+    let mut cfg = cbem_core::synth::domain("city-a").unwrap();
     cfg.size = 512;
-    let pair = cbem_core::data::synth::generate_pair(&cfg, 3, 0);
+    let pair = cbem_core::synth::generate_pair(&cfg, 3, 0);
     let p = |n: &str| dir.path().join(n);
-    cbem_core::data::raster::write_raster_tiff(&p("l.tif"), &pair.left).unwrap();
-    cbem_core::data::raster::write_raster_tiff(&p("r.tif"), &pair.right).unwrap();
+    cbem_core::io::tiff::write_raster_tiff(&p("l.tif"), &pair.left).unwrap();
+    cbem_core::io::tiff::write_raster_tiff(&p("r.tif"), &pair.right).unwrap();
     let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tiny");
     let (lp, rp) = (p("l.tif"), p("r.tif"));
     let infer = |tag: &str, extra: &[&str]| {

@@ -5,7 +5,7 @@
 use candle_core::Device;
 use cbem_core::metrics::median;
 use cbem_nn::config::ModelConfig;
-use cbem_runner::model::Engine;
+use cbem_runner::ort::Engine;
 use cbem_tests::textured_pair;
 use cbem_train::batch::plane_tensor;
 use cbem_train::core_training::build_model;

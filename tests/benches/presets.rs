@@ -10,7 +10,7 @@
 
 use candle_core::Device;
 use cbem_core::metrics::median;
-use cbem_runner::model::Engine;
+use cbem_runner::ort::Engine;
 use cbem_tests::{textured_pair, write_untrained_run};
 use cbem_train::batch::plane_tensor;
 use cbem_train::bench::train_step;

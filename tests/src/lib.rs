@@ -125,9 +125,9 @@ pub fn run_onnx(
 pub fn ort_env() -> &'static ort::environment::Environment {
     static ENV: std::sync::OnceLock<ort::environment::Environment> = std::sync::OnceLock::new();
     ENV.get_or_init(|| {
-        let lib = cbem_runner::ortlib::locate(None)
+        let lib = cbem_runner::ort::locate(None)
             .unwrap_or_else(|e| panic!("{e} (run scripts/setup-ort.sh first)"));
-        cbem_runner::ortlib::init(&lib).expect("onnxruntime init")
+        cbem_runner::ort::init(&lib).expect("onnxruntime init")
     })
 }
 

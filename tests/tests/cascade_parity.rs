@@ -16,7 +16,7 @@ use cbem_nn::init::seeded_init;
 use cbem_nn::layers::{hourglass3d, Emit};
 use cbem_nn::model::RefineAggregation;
 use cbem_nn::ops;
-use cbem_runner::model::Engine;
+use cbem_runner::ort::Engine;
 use cbem_tests::{abs_diff, run_onnx, textured_pair, write_untrained_run};
 use cbem_train::batch::{plane_tensor, tensor_plane};
 use cbem_train::core_training::load_run;

@@ -95,7 +95,7 @@ fn cbem_trains_resumes_exports_and_matches_its_graph() {
     assert_eq!(reloaded.core.sha256, core_sha);
     assert_eq!(reloaded.provenance["cbem"]["output"], OUTPUT);
     let env = cbem_tests::ort_env();
-    cbem_runner::model::Engine::load(env, &model_dir, 1).unwrap();
+    cbem_runner::ort::Engine::load(env, &model_dir, 1).unwrap();
 
     // the exported graph computes the trained model's score on the core's outputs
     let (_, _, core_model) = load_run(&core).unwrap();
@@ -123,7 +123,7 @@ fn cbem_trains_resumes_exports_and_matches_its_graph() {
 
     // the runner's engine returns CBEM's score (not sigma) for a folder with a CBEM graph: the
     // same as candle's score up to the core's own candle/onnxruntime difference (~1e-5 px)
-    let mut engine = cbem_runner::model::Engine::load(env, &model_dir, 1).unwrap();
+    let mut engine = cbem_runner::ort::Engine::load(env, &model_dir, 1).unwrap();
     assert!(engine.has_cbem());
     let (pl, pr) = textured_pair(77, 50, 2.0);
     let (_, score) = engine.run(&pl, &pr).unwrap();

@@ -8,7 +8,7 @@
 
 use candle_core::Device;
 use cbem_nn::model::CoreModel;
-use cbem_runner::model::{Engine, ViewStats};
+use cbem_runner::ort::{Engine, ViewStats};
 use cbem_tests::{abs_diff, textured_pair, write_untrained_run};
 use cbem_train::batch::{plane_tensor, tensor_plane};
 use cbem_train::core_training::load_run;
@@ -95,7 +95,7 @@ fn exported_core_matches_candle_with_given_stats_and_defaults_to_per_image() {
         },
     );
     let (cd, cs) = candle_forward_with(&model, &l, &r, Some(stats));
-    let (od, os) = engine.run_with_stats(&l, &r, Some(stats)).unwrap();
+    let (od, os) = engine.core(&l, &r, Some(stats)).unwrap();
     let (dmax, _) = abs_diff(&cd, &od.data);
     let (smax, _) = abs_diff(&cs, &os.data);
     eprintln!("with stats: disparity max {dmax:.2e}, sigma max {smax:.2e}");
@@ -127,9 +127,7 @@ fn exported_core_matches_candle_with_given_stats_and_defaults_to_per_image() {
             std: v.sqrt() as f32,
         }
     };
-    let (ed, _) = engine
-        .run_with_stats(&l, &r, Some((own(&l), own(&r))))
-        .unwrap();
+    let (ed, _) = engine.core(&l, &r, Some((own(&l), own(&r)))).unwrap();
     let (dmax1, _) = abs_diff(&dd.data, &ed.data);
     assert!(dmax1 <= DISP_TOL, "own stats fed vs default: {dmax1}");
 }

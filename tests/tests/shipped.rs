@@ -4,7 +4,7 @@
 use cbem_core::manifest::Manifest;
 use cbem_core::metrics::DispStats;
 use cbem_core::synth::{domain, generate_pair};
-use cbem_runner::model::Engine;
+use cbem_runner::ort::Engine;
 use std::path::Path;
 
 #[test]
@@ -12,9 +12,9 @@ fn shipped_tiny_model_loads_verifies_and_beats_zero() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tiny");
     let m = Manifest::load(&dir).unwrap();
     m.verify(&dir).unwrap();
-    let lib = cbem_runner::ortlib::locate(None)
+    let lib = cbem_runner::ort::locate(None)
         .unwrap_or_else(|e| panic!("{e} (run scripts/setup-ort.sh first)"));
-    let env = cbem_runner::ortlib::init(&lib).unwrap();
+    let env = cbem_runner::ort::init(&lib).unwrap();
     let mut engine = Engine::load(&env, &dir, 2).unwrap();
     let mut cfg = domain("city-a").unwrap();
     cfg.size = 256;
@@ -73,9 +73,9 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         size < 25 << 20,
         "models/default is {size} bytes (limit 25 MB)"
     );
-    let lib = cbem_runner::ortlib::locate(None)
+    let lib = cbem_runner::ort::locate(None)
         .unwrap_or_else(|e| panic!("{e} (run scripts/setup-ort.sh first)"));
-    let env = cbem_runner::ortlib::init(&lib).unwrap();
+    let env = cbem_runner::ort::init(&lib).unwrap();
     let mut engine = Engine::load(&env, &dir, 2).unwrap();
     assert!(engine.has_cbem());
     let (dmin, dmax) = (m.disparity_range.min, m.disparity_range.max);
@@ -83,7 +83,7 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
     let mut st_f = DispStats::default();
     let mut st_p = DispStats::default();
     let mut st_m = DispStats::default();
-    let scales = cbem_runner::fusion::ScaleChoice::Auto.resolve(engine.has_cbem());
+    let scales = cbem_runner::post::ScaleChoice::Auto.resolve(engine.has_cbem());
     assert_eq!(
         scales,
         vec![1, 2],
@@ -101,16 +101,16 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         assert!(score.data.iter().all(|v| (0.0..=1.0).contains(v)));
         let gt = s.disp.unwrap();
         st.accumulate(&d.data, &gt.data, dmin, dmax);
-        let post = cbem_runner::postfilter::WeightedMedian::DEFAULT;
-        let plain = cbem_runner::postfilter::WeightedMedian {
+        let post = cbem_runner::post::WeightedMedian::DEFAULT;
+        let plain = cbem_runner::post::WeightedMedian {
             score_votes: false,
             ..post
         };
-        let std = cbem_runner::postfilter::plane_std(&s.left);
-        let p = cbem_runner::postfilter::weighted_median(&d, &s.left, plain, std, 2);
+        let std = cbem_runner::post::median::plane_std(&s.left);
+        let p = cbem_runner::post::median::weighted_median(&d, &s.left, plain, std, 2);
         st_p.accumulate(&p.data, &gt.data, dmin, dmax);
         // what the runner does: the pair's CBEM score weights the votes
-        let f = cbem_runner::postfilter::filter_pair(
+        let f = cbem_runner::post::lr::filter_pair(
             &mut engine,
             &s.left,
             &s.right,
@@ -124,7 +124,7 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         .unwrap();
         st_f.accumulate(&f.data, &gt.data, dmin, dmax);
         // the runner's default: both scales, fused by the score-weighted filter
-        let m = cbem_runner::fusion::predict(
+        let m = cbem_runner::post::predict(
             &mut engine,
             &s.left,
             &s.right,

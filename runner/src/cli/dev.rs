@@ -5,8 +5,8 @@
 use crate::error::{Error, Result};
 use crate::ort::{self, Engine};
 use cbem_core::contract::INVALID_DISP;
-use cbem_core::data::raster::Plane;
-use cbem_core::io::stream::{SampleType, Source, StripWriter, TileWriter};
+use cbem_core::io::tiff::{SampleType, Source, StripWriter, TileWriter};
+use cbem_core::plane::Plane;
 use clap::{Args, Subcommand};
 use serde_json::json;
 use std::path::{Path, PathBuf};

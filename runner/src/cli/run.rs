@@ -6,7 +6,7 @@ use crate::error::{Error, Param, ParamProblem, Result};
 use crate::eval::{EvalJob, EvalSummary};
 use crate::infer::{InferReport, Job};
 use crate::post::WeightedMedian;
-use cbem_core::data::dataset::Format;
+use cbem_core::dataset::Format;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 

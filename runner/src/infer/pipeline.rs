@@ -15,8 +15,9 @@ use crate::error::Result;
 use crate::ort::ViewStats;
 use crate::post::lr_check;
 use cbem_core::contract::{sanitize, INVALID_DISP, NODATA_TEXT};
-use cbem_core::data::raster::{GeoTags, Plane};
-use cbem_core::io::stream::{tiff_tile, SampleType, Source, TileWriter};
+use cbem_core::io::tiff::GeoTags;
+use cbem_core::io::tiff::{tiff_tile, SampleType, Source, TileWriter};
+use cbem_core::plane::Plane;
 use indicatif::ProgressBar;
 use std::path::Path;
 

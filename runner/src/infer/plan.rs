@@ -14,8 +14,8 @@
 //! model, 1024 px, 256 px tiles, max 1.3e-2 / mean 4e-4 px instead of 3.1 / 0.07 px.
 
 use crate::error::Result;
-use cbem_core::data::raster::Plane;
-use cbem_core::io::stream::Source;
+use cbem_core::io::tiff::Source;
+use cbem_core::plane::Plane;
 
 /// How a scene is cut into tiles.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -4,7 +4,7 @@
 use crate::error::Result;
 use crate::preview;
 use cbem_core::contract::INVALID_DISP;
-use cbem_core::data::raster::Plane;
+use cbem_core::plane::Plane;
 use std::path::Path;
 
 /// Longest side of the preview PNG; larger scenes are subsampled by an integer factor so the

@@ -3,9 +3,9 @@
 use super::contract::{check_cbem, check_core};
 use super::folder::check_sha;
 use crate::error::{Error, Result};
-use cbem_core::contract::{CBEM_OUTPUT, CORE_OUTPUTS, STATS_INPUTS};
-use cbem_core::data::raster::Plane;
+use cbem_core::contract::{CBEM_INPUTS, CBEM_OUTPUT, CORE_INPUTS, CORE_OUTPUTS, STATS_INPUTS};
 use cbem_core::manifest::Manifest;
+use cbem_core::plane::Plane;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 use ort::value::TensorRef;
@@ -182,7 +182,7 @@ impl Engine {
         let stats = stats
             .filter(|_| self.has_stats)
             .map(|(l, r)| [[l.mean, l.std, 1.0], [r.mean, r.std, 1.0]]);
-        let mut inputs = ort::inputs!["left" => lt, "right" => rt];
+        let mut inputs = ort::inputs![CORE_INPUTS[0] => lt, CORE_INPUTS[1] => rt];
         if let Some(st) = &stats {
             for (name, v) in STATS_INPUTS.iter().zip(st) {
                 let t = TensorRef::from_array_view(([1usize, 3], v.as_slice()))
@@ -251,10 +251,10 @@ impl Engine {
         };
         let what = "a CBEM input";
         let inputs = ort::inputs![
-            "left" => tensor(left, shape, what)?,
-            "right" => tensor(right, shape, what)?,
-            "disparity" => tensor(disparity, shape, what)?,
-            "sigma" => tensor(sigma, shape, what)?,
+            CBEM_INPUTS[0] => tensor(left, shape, what)?,
+            CBEM_INPUTS[1] => tensor(right, shape, what)?,
+            CBEM_INPUTS[2] => tensor(disparity, shape, what)?,
+            CBEM_INPUTS[3] => tensor(sigma, shape, what)?,
         ];
         let out = cb.run(inputs).map_err(|e| {
             Error::ort(

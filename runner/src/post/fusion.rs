@@ -16,7 +16,7 @@ use super::median::{plane_std, usable, weighted_median_fused, WeightedMedian};
 use super::scaled::{core_scaled, run_scaled};
 use crate::error::{Error, Param, ParamProblem, Result};
 use crate::ort::{Engine, ViewStats};
-use cbem_core::data::raster::Plane;
+use cbem_core::plane::Plane;
 
 /// Pixels a candidate's range is shrunk by on each side before the base disparity must lie
 /// inside it: the base run is itself off by a pixel or two near depth jumps, and the candidate's

@@ -5,7 +5,7 @@ use super::scaled::run_scaled;
 use crate::error::Result;
 use crate::ort::{Engine, ViewStats};
 use cbem_core::contract::INVALID_DISP;
-use cbem_core::data::raster::Plane;
+use cbem_core::plane::Plane;
 
 /// Left-right consistency: 1 where the right view's disparity at the matched pixel agrees within
 /// 1 px. `right_same_sign` is the right-view disparity in the left view's sign (x_l = x_r + d).

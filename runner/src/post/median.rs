@@ -9,7 +9,7 @@
 
 use crate::error::{Error, Param, ParamProblem, Result};
 use cbem_core::contract::INVALID_DISP;
-use cbem_core::data::raster::Plane;
+use cbem_core::plane::Plane;
 
 /// Parameters of the weighted-median post-filter.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]

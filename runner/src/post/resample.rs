@@ -7,7 +7,7 @@
 //! each factor x factor block, the exact inverse of a box-filtered upsampling and the average of
 //! the disparities the finer grid found inside each output pixel.
 
-use cbem_core::data::raster::Plane;
+use cbem_core::plane::Plane;
 
 /// Keys' cubic convolution coefficient (OpenCV's choice; Catmull-Rom would be -0.5).
 const A: f32 = -0.75;

@@ -4,7 +4,7 @@
 use super::resample::{downsample_mean, upsample_cubic};
 use crate::error::{Error, Param, ParamProblem, Result};
 use crate::ort::{Engine, ViewStats};
-use cbem_core::data::raster::Plane;
+use cbem_core::plane::Plane;
 use std::borrow::Cow;
 
 /// The core graph's (disparity, sigma) for the pair with the core run on the views upsampled by

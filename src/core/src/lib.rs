@@ -4,7 +4,6 @@
 
 #![warn(missing_docs)]
 
-mod compat;
 pub mod contract;
 pub mod dataset;
 pub mod error;
@@ -20,6 +19,3 @@ pub mod sys;
 pub mod viz;
 
 pub use error::{Error, Result};
-
-// Old module path, kept until the other crates move (see `compat`).
-pub use compat::data;

@@ -11,6 +11,3 @@ mod tests;
 pub use pfm::write_pfm;
 pub use png::{write_png_rgb, write_raster_png};
 pub use read::{read_disparity, read_raster};
-
-// Old module paths, kept until the other crates move (see `crate::compat`).
-pub use crate::compat::io::{stream, tiffout};
