@@ -198,13 +198,6 @@ pub enum Error {
         /// Why not.
         problem: OutputProblem,
     },
-    /// A dataset layout name that is not one of the known layouts.
-    DatasetFormat {
-        /// The name given.
-        value: String,
-        /// `cbem`'s parse error.
-        source: cbem_core::Error,
-    },
     /// An evaluation pair without ground truth.
     NoGroundTruth {
         /// The pair's name.
@@ -251,8 +244,6 @@ pub trait Naming {
     fn range_hint(&self, e: &RangeError) -> Option<&'static str>;
     /// Naming a model folder.
     fn model_choice(&self) -> &'static str;
-    /// The dataset layout.
-    fn dataset_format(&self) -> &'static str;
 }
 
 /// The library's own wording, used by `Display`.
@@ -299,10 +290,6 @@ impl Naming for PlainNames {
 
     fn model_choice(&self) -> &'static str {
         "no model folder given"
-    }
-
-    fn dataset_format(&self) -> &'static str {
-        "dataset format"
     }
 }
 
@@ -382,9 +369,6 @@ impl Error {
                 path,
                 problem,
             } => output_message(names, *output, path, problem),
-            Error::DatasetFormat { value, source } => {
-                format!("{} {value}: {source}", names.dataset_format())
-            }
             Error::NoGroundTruth { pair } => {
                 format!("pair {pair}: no ground-truth disparity to evaluate against")
             }
@@ -482,7 +466,7 @@ impl fmt::Display for Error {
 impl std::error::Error for Error {
     fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
         match self {
-            Error::Data(e) | Error::DatasetFormat { source: e, .. } => Some(e),
+            Error::Data(e) => Some(e),
             Error::Ort { source, .. } => Some(source),
             Error::Json(e) => Some(e),
             Error::Io { source, .. } => Some(source),

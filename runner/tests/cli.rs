@@ -633,7 +633,7 @@ fn eval_unknown_format() {
         "--format",
         "kitti",
     ]);
-    assert_one_line_error(&res, "expected us3d, whu, folder or sceneflow");
+    assert_one_line_error(&res, "possible values: us3d, whu, folder, sceneflow");
 }
 
 #[test]

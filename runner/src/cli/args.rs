@@ -3,6 +3,7 @@
 use super::dev;
 use crate::infer::{SceneStats, DEFAULT_MARGIN, DEFAULT_TILE};
 use crate::post::{ScaleChoice, WeightedMedian};
+use cbem_core::cli::FormatArg;
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
 
@@ -150,9 +151,9 @@ pub struct EvalArgs {
     /// Dataset folder.
     #[arg(long, value_name = "DIR")]
     pub data: PathBuf,
-    /// Dataset layout: us3d, whu, folder or sceneflow.
-    #[arg(long, value_name = "FORMAT")]
-    pub format: String,
+    /// Dataset layout.
+    #[arg(long, value_enum, value_name = "FORMAT")]
+    pub format: FormatArg,
     /// Write each predicted disparity as <name>.tif (and a preview <name>.png) into this folder.
     #[arg(long, value_name = "DIR")]
     pub out_dir: Option<PathBuf>,

@@ -47,10 +47,6 @@ impl Naming for Flags {
     fn model_choice(&self) -> &'static str {
         "no --model given"
     }
-
-    fn dataset_format(&self) -> &'static str {
-        "--format"
-    }
 }
 
 /// The one line the CLI prints for `e` (after `error: `).

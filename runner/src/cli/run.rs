@@ -103,16 +103,13 @@ pub fn eval(
     threads: usize,
     progress: bool,
 ) -> Result<EvalSummary> {
-    let format: Format = a.format.parse().map_err(|source| Error::DatasetFormat {
-        value: a.format.clone(),
-        source,
-    })?;
+    let format: Format = a.format.format();
     let post = a.post.filter()?;
     let job = EvalJob {
         model: model_dir(a.model.as_deref())?,
         data: a.data.clone(),
         format,
-        format_name: a.format.clone(),
+        format_name: a.format.name(),
         out_dir: a.out_dir.clone(),
         range: (a.dmin, a.dmax),
         report: a.report.clone(),

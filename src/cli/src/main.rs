@@ -74,7 +74,7 @@ fn main() -> ExitCode {
     tune_malloc();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
-        Err(e) => return errors::clap_exit(e, "cbem"),
+        Err(e) => return cbem_core::cli::clap_exit(e, "cbem"),
     };
     match run(cli.cmd) {
         Ok(()) => ExitCode::SUCCESS,

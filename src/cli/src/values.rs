@@ -1,38 +1,8 @@
 //! The closed sets of values the `cbem` options take, as clap `ValueEnum`s: clap lists them in
 //! `--help` and refuses anything else with its own error, before any work starts.
 
+pub use cbem_core::cli::FormatArg;
 use clap::ValueEnum;
-
-/// Dataset layouts (`--format`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum FormatArg {
-    /// US3D track-2: `*_LEFT_RGB.tif`, `*_RIGHT_RGB.tif`, optional `*_LEFT_DSP.tif`.
-    Us3d,
-    /// WHU-Stereo: `left/`, `right/`, `disp/`.
-    Whu,
-    /// `left/`, `right/`, optional `disp/` with equal file stems.
-    Folder,
-    /// SceneFlow: `frames_cleanpass/` or `frames_finalpass/`, `disparity/`.
-    Sceneflow,
-}
-
-impl FormatArg {
-    /// The dataset layout.
-    pub fn format(self) -> cbem_core::dataset::Format {
-        use cbem_core::dataset::Format;
-        match self {
-            FormatArg::Us3d => Format::Us3d,
-            FormatArg::Whu => Format::Whu,
-            FormatArg::Folder => Format::Folder,
-            FormatArg::Sceneflow => Format::SceneFlow,
-        }
-    }
-
-    /// The name saved in run configurations.
-    pub fn name(self) -> String {
-        self.format().to_string()
-    }
-}
 
 /// Core model and schedule presets (`--preset`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

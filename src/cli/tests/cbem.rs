@@ -91,7 +91,7 @@ fn unknown_preset_and_bad_refinement_width_are_refused() {
         "--out",
         s(&run),
     ]);
-    assert_fails(&o, "unknown preset \"huge\"");
+    assert_fails(&o, "invalid value 'huge' for '--preset");
     let o = cbem(&[
         "train",
         "--data",

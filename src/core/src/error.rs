@@ -55,10 +55,6 @@ pub enum Error {
         /// Second height.
         b_h: usize,
     },
-    /// Bad arguments or configuration. Kept for the other crates of the workspace, which build it
-    /// from their own checks; this crate uses the structured variants below instead.
-    #[error("{0}")]
-    Invalid(String),
     /// A name that is not one of a fixed set (a dataset format, ...).
     #[error("unknown {kind} '{name}' (expected {expected})")]
     UnknownName {

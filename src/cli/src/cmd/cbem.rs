@@ -1,6 +1,7 @@
 //! `cbem train-cbem`, `eval-cbem` and `export-cbem`: step 2 of the routine, the error score's
 //! quality, and adding `cbem.onnx` to a model folder.
 
+use crate::cmd::schedule::{Fields, ScheduleArgs};
 use crate::values::{CbemPresetArg, FormatArg};
 use anyhow::Result;
 use cbem_nn::cbem::CbemConfig;
@@ -35,48 +36,8 @@ pub struct TrainCbemArgs {
     /// Continue the run in --out from its newest checkpoint.
     #[arg(long)]
     resume: bool,
-    /// Override the number of steps.
-    #[arg(long)]
-    steps: Option<usize>,
-    /// Override the steps between checkpoints.
-    #[arg(long)]
-    epoch_steps: Option<usize>,
-    /// Override the crop side.
-    #[arg(long)]
-    crop: Option<usize>,
-    /// Override the batch size.
-    #[arg(long)]
-    batch: Option<usize>,
-    /// Override the learning rate.
-    #[arg(long)]
-    lr: Option<f64>,
-    /// Override the seed.
-    #[arg(long)]
-    seed: Option<u64>,
-    /// Stop at the first checkpoint once this many steps are done (continue with --resume).
-    #[arg(long)]
-    stop_after: Option<usize>,
-}
-
-fn override_schedule(tc: &mut CbemTrainConfig, a: &TrainCbemArgs) {
-    if let Some(v) = a.steps {
-        tc.steps = v;
-    }
-    if let Some(v) = a.epoch_steps {
-        tc.steps_per_epoch = v.max(1);
-    }
-    if let Some(v) = a.crop {
-        tc.crop = v;
-    }
-    if let Some(v) = a.batch {
-        tc.batch = v.max(1);
-    }
-    if let Some(v) = a.lr {
-        tc.lr = v;
-    }
-    if let Some(v) = a.seed {
-        tc.seed = v;
-    }
+    #[command(flatten)]
+    schedule: ScheduleArgs,
 }
 
 /// Runs `cbem train-cbem`.
@@ -93,12 +54,20 @@ pub fn train(a: TrainCbemArgs) -> Result<()> {
             format: a.format.name(),
         }
     };
-    override_schedule(&mut rc.train, &a);
+    let tc = &mut rc.train;
+    a.schedule.apply(Fields {
+        steps: &mut tc.steps,
+        steps_per_epoch: &mut tc.steps_per_epoch,
+        crop: &mut tc.crop,
+        batch: &mut tc.batch,
+        lr: &mut tc.lr,
+        seed: &mut tc.seed,
+    });
     let t = Instant::now();
     let opts = CbemTrainOptions {
         out: a.out.clone(),
         resume: a.resume,
-        stop_at: a.stop_after,
+        stop_at: a.schedule.stop_after,
     };
     let sum = cbem_training::train_cbem(&rc, &opts)?;
     println!(

@@ -5,5 +5,6 @@ pub mod bench;
 pub mod cbem;
 pub mod export;
 pub mod finetune;
+pub mod schedule;
 pub mod synth;
 pub mod train;

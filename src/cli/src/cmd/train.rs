@@ -1,5 +1,6 @@
 //! `cbem train`: the core alone, or with `--stages` the paper's routine.
 
+use crate::cmd::schedule::{Fields, ScheduleArgs};
 use crate::values::{CbemPresetArg, FormatArg, PresetArg, StageArg};
 use anyhow::{Context, Result};
 use cbem_core::dataset::list_pairs;
@@ -33,30 +34,11 @@ pub struct TrainArgs {
     /// Continue the run in --out from its newest checkpoint.
     #[arg(long)]
     resume: bool,
-    /// Override the preset's number of steps.
-    #[arg(long)]
-    steps: Option<usize>,
-    /// Override the steps per epoch (validation + checkpoint interval).
-    #[arg(long)]
-    epoch_steps: Option<usize>,
-    /// Override the crop size.
-    #[arg(long)]
-    crop: Option<usize>,
-    /// Override the batch size.
-    #[arg(long)]
-    batch: Option<usize>,
-    /// Override the peak learning rate.
-    #[arg(long)]
-    lr: Option<f64>,
-    /// Override the seed.
-    #[arg(long)]
-    seed: Option<u64>,
+    #[command(flatten)]
+    schedule: ScheduleArgs,
     /// Override the disparity range [-dmax, dmax) (multiple of 8).
     #[arg(long)]
     dmax: Option<f32>,
-    /// Stop at the first checkpoint once this many steps are done (continue with --resume).
-    #[arg(long)]
-    stop_after: Option<usize>,
     /// Add the full-resolution refinement of this width after the last stage (a new run
     /// only; with --init from a core without it, the refinement starts as the identity).
     #[arg(long)]
@@ -147,21 +129,14 @@ fn run_config(a: &TrainArgs) -> Result<RunConfig> {
 }
 
 fn override_schedule(tc: &mut TrainConfig, a: &TrainArgs) {
-    let set = |dst: &mut usize, v: Option<usize>, min: usize| {
-        if let Some(v) = v {
-            *dst = v.max(min);
-        }
-    };
-    set(&mut tc.steps, a.steps, 0);
-    set(&mut tc.steps_per_epoch, a.epoch_steps, 1);
-    set(&mut tc.crop, a.crop, 0);
-    set(&mut tc.batch, a.batch, 1);
-    if let Some(v) = a.lr {
-        tc.lr = v;
-    }
-    if let Some(v) = a.seed {
-        tc.seed = v;
-    }
+    a.schedule.apply(Fields {
+        steps: &mut tc.steps,
+        steps_per_epoch: &mut tc.steps_per_epoch,
+        crop: &mut tc.crop,
+        batch: &mut tc.batch,
+        lr: &mut tc.lr,
+        seed: &mut tc.seed,
+    });
     if let Some(v) = a.w_smooth {
         tc.loss.w_sm = v;
     }
@@ -303,7 +278,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         out: a.out.clone(),
         resume: a.resume,
         progress: !a.quiet,
-        stop_at: a.stop_after,
+        stop_at: a.schedule.stop_after,
     };
     let sum = match core_training::train(&rc, &opts) {
         Ok(s) => s,

@@ -10,8 +10,9 @@ use crate::error::{Error, Result};
 use crate::finetune::config::FinetuneRunConfig;
 use crate::finetune::selfsup::{selfsup_loss, trust_mask, validate};
 use crate::run::{self, files, save_tensors, var_tensors, RunFolder, Session, Start};
-use crate::trainer::{self, EpochEnd, Schedule, StepLoss, Task};
+use crate::trainer::{self, EpochEnd, Outcome, Schedule, StepLoss, Task};
 use candle_core::Device;
+use candle_nn::VarMap;
 use cbem_core::dataset::Format;
 use cbem_core::metrics::DispStats;
 use cbem_nn::cbem::CbemModel;
@@ -255,7 +256,17 @@ pub fn finetune(rc: &FinetuneRunConfig, opts: &FinetuneOptions) -> Result<Finetu
     };
     let out = trainer::train(&mut task, &mut session, &vm, sched, &bar)?;
     bar.finish_and_clear();
-    let hist = task.hist;
+    finish(&folder, &vm, &out, task.hist)
+}
+
+/// The summary of a session; for a finished run also the final weights: the previous epoch's
+/// checkpoint after an early stop, else the current weights.
+fn finish(
+    folder: &RunFolder,
+    vm: &VarMap,
+    out: &Outcome,
+    hist: Vec<f32>,
+) -> Result<FinetuneSummary> {
     if !out.finished {
         return Ok(FinetuneSummary {
             steps_done: out.steps_done,
@@ -265,11 +276,12 @@ pub fn finetune(rc: &FinetuneRunConfig, opts: &FinetuneOptions) -> Result<Finetu
         });
     }
     let latest = folder.latest()?;
+    let final_w = folder.path(files::WEIGHTS);
     if out.stopped {
         let w = candle_core::safetensors::load(folder.path(&latest.weights), &Device::Cpu)?;
         save_tensors(&final_w, &w)?;
     } else {
-        save_tensors(&final_w, &var_tensors(&vm))?;
+        save_tensors(&final_w, &var_tensors(vm))?;
     }
     Ok(FinetuneSummary {
         steps_done: out.steps_done.max(latest.step),
