@@ -2,6 +2,8 @@
 //! optimizer, one run-folder layout and one training loop, and export of trained weights to the
 //! model folders the runner executes.
 
+#![warn(missing_docs)]
+
 pub mod batch;
 pub mod bench;
 pub mod cbem_training;
