@@ -156,11 +156,11 @@ fn diff(a: &DiffArgs) -> Result<serde_json::Value> {
     let (mut max, mut sum, mut n, mut over1) = (0.0f64, 0.0f64, 0u64, 0u64);
     let mut bitwise = 0u64;
     let mut yy = b;
-    while yy + b < h {
+    while yy.saturating_add(b) < h {
         let y1 = (yy + 256).min(h - b);
         let (p, q) = (x.rows(yy, y1)?, y.rows(yy, y1)?);
         for r in 0..y1 - yy {
-            for c in b..w - b {
+            for c in b..w.saturating_sub(b) {
                 let (u, v) = (p.data[r * w + c], q.data[r * w + c]);
                 bitwise += u64::from(u.to_bits() != v.to_bits());
                 if u == INVALID_DISP || v == INVALID_DISP {
