@@ -190,3 +190,24 @@ fn resume_keeps_the_starting_command_in_the_provenance() {
     assert_eq!(resumed[0]["from_step"], serde_json::json!(2));
     assert!(resumed[0]["command"].as_str().unwrap().contains("--resume"));
 }
+
+#[test]
+fn routine_steps_out_of_order_are_refused_before_any_folder_exists() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data);
+    let run = tmp.path().join("routine");
+    let o = cbem(&[
+        "train",
+        "--data",
+        s(&data),
+        "--preset",
+        "tiny3",
+        "--stages",
+        "cbem,core",
+        "--out",
+        s(&run),
+    ]);
+    assert_fails(&o, "order core,cbem,finetune");
+    assert!(!run.exists(), "a refused routine left {}", run.display());
+}

@@ -10,7 +10,7 @@ use cbem_train::cbem_training::{CbemRunConfig, CbemTrainConfig};
 use cbem_train::config::TrainConfig;
 use cbem_train::core_training::{self, RunConfig, TrainOptions};
 use cbem_train::finetune::FinetuneConfig;
-use cbem_train::routine::{self, Routine};
+use cbem_train::routine::{self, Routine, Stage};
 use cbem_train::run::files;
 use clap::Args;
 use std::path::{Path, PathBuf};
@@ -191,10 +191,8 @@ fn write_provenance(out: &Path, resume: bool) -> Result<()> {
     Ok(())
 }
 
-/// The routine of `--stages` in the folder `--out`.
-fn run_routine(a: &TrainArgs, rc: RunConfig, stages: &[StageArg]) -> Result<()> {
-    let stages: Vec<_> = stages.iter().map(|s| s.stage()).collect();
-    routine::check_stages(&stages)?;
+/// The routine's steps in the folder `--out`.
+fn run_routine(a: &TrainArgs, rc: RunConfig, stages: Vec<Stage>) -> Result<()> {
     let cbem = match &a.labelled {
         Some(l) => {
             let mut train = CbemTrainConfig::preset(a.cbem_preset.name());
@@ -264,12 +262,19 @@ fn run_routine(a: &TrainArgs, rc: RunConfig, stages: &[StageArg]) -> Result<()> 
 /// Runs `cbem train`.
 pub fn run(a: TrainArgs) -> Result<()> {
     let rc = run_config(&a)?;
-    // a bad data folder must not leave a run folder behind
+    let stages: Option<Vec<Stage>> = a
+        .stages
+        .as_ref()
+        .map(|s| s.iter().map(|s| s.stage()).collect());
+    // a bad data folder or step list must not leave a run folder behind
+    if let Some(s) = &stages {
+        routine::check_stages(s)?;
+    }
     list_pairs(&rc.data, rc.format.parse()?)?;
     let created = !a.out.exists();
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
-    if let Some(stages) = &a.stages {
+    if let Some(stages) = stages {
         return run_routine(&a, rc, stages);
     }
     write_provenance(&a.out, a.resume)?;
