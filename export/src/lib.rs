@@ -4,6 +4,8 @@
 //! forward emits its ONNX nodes, and its weights become initializers named by their VarBuilder
 //! paths, so safetensors and ONNX share one naming.
 
+#![warn(missing_docs)]
+
 use candle_core::{DType, Tensor};
 use candle_onnx::onnx::{
     attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,

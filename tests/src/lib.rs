@@ -1,5 +1,7 @@
 //! Shared helpers of the cross-crate tests: deterministic inputs and an exported tiny model.
 
+#![warn(missing_docs)]
+
 use cbem_core::plane::Plane;
 use cbem_nn::config::ModelConfig;
 use cbem_nn::init::{named_vars, seeded_init};

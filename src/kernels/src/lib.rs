@@ -7,6 +7,8 @@
 //! building blocks for candle's autograd. Inputs that are not contiguous are copied first.
 //! Only the CPU device is implemented (2-D ops fall back to candle on other devices).
 
+#![warn(missing_docs)]
+
 mod engine;
 mod micro;
 mod ops;
