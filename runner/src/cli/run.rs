@@ -4,7 +4,7 @@ use super::args::{Cli, Command, EvalArgs, InferArgs, PostArgs};
 use super::dev;
 use crate::error::{Error, Param, ParamProblem, Result};
 use crate::eval::{EvalJob, EvalSummary};
-use crate::infer::{InferReport, Job};
+use crate::infer::{InferReport, Job, Settings};
 use crate::post::WeightedMedian;
 use cbem_core::dataset::Format;
 use serde::Serialize;
@@ -85,13 +85,15 @@ pub fn infer(
         right_out: a.right_out.clone(),
         lr_mask: a.lr_mask.clone(),
         preview: a.preview.clone(),
-        range: (a.min_disp, a.max_disp),
-        tile: a.tile,
-        margin: a.margin,
-        scene_stats: a.scene_stats,
-        post: a.post.filter()?,
-        scales: a.scales.clone(),
-        progress,
+        settings: Settings {
+            range: (a.min_disp, a.max_disp),
+            tile: a.tile,
+            margin: a.margin,
+            scene_stats: a.scene_stats,
+            post: a.post.filter()?,
+            scales: a.scales.clone(),
+            progress,
+        },
     };
     crate::infer::infer(&job, ort_lib, threads)
 }

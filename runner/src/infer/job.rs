@@ -26,7 +26,44 @@ pub enum SceneStats {
     Never,
 }
 
-/// What `infer` is asked to do.
+/// How a scene is matched, whatever it is read from and written to: the part of a job that the
+/// file runner and the in-memory binding share.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// Requested search range; `None` takes the model's.
+    pub range: (Option<f32>, Option<f32>),
+    /// Interior tile side; 0 for one tile over the whole scene.
+    pub tile: usize,
+    /// Context margin.
+    pub margin: usize,
+    /// When to standardise tiles by whole-scene statistics.
+    pub scene_stats: SceneStats,
+    /// Edge-aware post-filter of each tile's disparity (radius 0: none). It runs on the tile
+    /// with its context margin, so tiles agree with a whole-image run when the margin is at
+    /// least the radius.
+    pub post: WeightedMedian,
+    /// Input scales the core runs at, fused per tile (see [`crate::post::fusion`]).
+    pub scales: ScaleChoice,
+    /// Show a progress bar on stderr (only drawn when stderr is a terminal).
+    pub progress: bool,
+}
+
+impl Default for Settings {
+    /// `cbem-run infer`'s defaults.
+    fn default() -> Self {
+        Settings {
+            range: (None, None),
+            tile: DEFAULT_TILE,
+            margin: DEFAULT_MARGIN,
+            scene_stats: SceneStats::Auto,
+            post: WeightedMedian::DEFAULT,
+            scales: ScaleChoice::Auto,
+            progress: false,
+        }
+    }
+}
+
+/// What `infer` is asked to do: which files, and [`Settings`].
 #[derive(Debug, Clone)]
 pub struct Job {
     /// Model folder.
@@ -46,22 +83,8 @@ pub struct Job {
     pub lr_mask: Option<PathBuf>,
     /// Colour preview output.
     pub preview: Option<PathBuf>,
-    /// Requested search range; `None` takes the model's.
-    pub range: (Option<f32>, Option<f32>),
-    /// Interior tile side; 0 for one tile over the whole scene.
-    pub tile: usize,
-    /// Context margin.
-    pub margin: usize,
-    /// When to standardise tiles by whole-scene statistics.
-    pub scene_stats: SceneStats,
-    /// Edge-aware post-filter of each tile's disparity (radius 0: none). It runs on the tile
-    /// with its context margin, so tiles agree with a whole-image run when the margin is at
-    /// least the radius.
-    pub post: WeightedMedian,
-    /// Input scales the core runs at, fused per tile (see [`crate::post::fusion`]).
-    pub scales: ScaleChoice,
-    /// Show a progress bar on stderr (only drawn when stderr is a terminal).
-    pub progress: bool,
+    /// How the scene is matched.
+    pub settings: Settings,
 }
 
 impl Job {

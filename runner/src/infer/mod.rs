@@ -8,7 +8,7 @@ pub mod report;
 pub mod run;
 pub mod thumb;
 
-pub use job::{Job, SceneStats, DEFAULT_MARGIN, DEFAULT_TILE};
+pub use job::{Job, SceneStats, Settings, DEFAULT_MARGIN, DEFAULT_TILE};
 pub use report::{InferReport, InferTimings};
-pub use run::infer;
+pub use run::{infer, Matched, Matcher, SceneFacts, Views};
 pub use thumb::PREVIEW_MAX;

@@ -21,50 +21,122 @@ use cbem_core::plane::Plane;
 use indicatif::ProgressBar;
 use std::path::Path;
 
+/// Where one output goes: a tiled TIFF being written, or a plane in memory (the binding's
+/// arrays). Both receive the same tiles, so an in-memory run returns the numbers a file run
+/// writes.
+pub enum Sink {
+    /// A tiled TIFF, moved into place by [`Outputs::finish`].
+    File(TileWriter),
+    /// A full-size plane.
+    Memory(Plane),
+}
+
+impl Sink {
+    fn put_f32(&mut self, x0: usize, y0: usize, w: usize, rows: usize, data: &[f32]) -> Result<()> {
+        match self {
+            Sink::File(t) => t.put_f32(x0, y0, w, rows, data)?,
+            Sink::Memory(p) => {
+                let pw = p.width;
+                for (k, row) in data.chunks_exact(w).take(rows).enumerate() {
+                    let at = (y0 + k) * pw + x0;
+                    p.data[at..at + w].copy_from_slice(row);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn put_u8(&mut self, x0: usize, y0: usize, w: usize, rows: usize, data: &[u8]) -> Result<()> {
+        match self {
+            Sink::File(t) => Ok(t.put_u8(x0, y0, w, rows, data)?),
+            Sink::Memory(_) => {
+                let as_f32: Vec<f32> = data.iter().map(|&v| f32::from(v)).collect();
+                self.put_f32(x0, y0, w, rows, &as_f32)
+            }
+        }
+    }
+
+    fn finish(self) -> Result<Option<Plane>> {
+        match self {
+            Sink::File(t) => {
+                t.finish()?;
+                Ok(None)
+            }
+            Sink::Memory(p) => Ok(Some(p)),
+        }
+    }
+}
+
 /// Every output of one run; dropped before [`Outputs::finish`], all temporary files are removed.
 pub struct Outputs {
-    disp: TileWriter,
-    score: Option<TileWriter>,
-    right: Option<TileWriter>,
-    mask: Option<TileWriter>,
+    disp: Sink,
+    score: Option<Sink>,
+    right: Option<Sink>,
+    mask: Option<Sink>,
 }
 
 impl Outputs {
     /// Creates the job's outputs for a `w` x `h` scene, one TIFF tile per processing tile
-    /// (rounded up to the multiple of 16 TIFF requires), with the left view's GeoTIFF tags.
+    /// (rounded up to the multiple of 16 TIFF requires), with the left view's GeoTIFF tags (the
+    /// right view's on the right disparity).
     pub fn create(
         job: &Job,
         (w, h): (usize, usize),
         plan: &Plan,
-        geo: Option<&GeoTags>,
+        geo: (Option<&GeoTags>, Option<&GeoTags>),
     ) -> Result<Self> {
         let tiles = (tiff_tile(plan.tile, w), tiff_tile(plan.tile, h));
-        let f32_out =
-            |p: &Path| TileWriter::create(p, w, h, tiles, SampleType::F32, Some(NODATA_TEXT), geo);
+        let f32_out = |p: &Path, geo| {
+            TileWriter::create(p, w, h, tiles, SampleType::F32, Some(NODATA_TEXT), geo)
+                .map(Sink::File)
+        };
         Ok(Outputs {
-            disp: f32_out(&job.out)?,
-            score: job.score.as_deref().map(f32_out).transpose()?,
-            right: job.right_out.as_deref().map(f32_out).transpose()?,
+            disp: f32_out(&job.out, geo.0)?,
+            score: job
+                .score
+                .as_deref()
+                .map(|p| f32_out(p, geo.0))
+                .transpose()?,
+            right: job
+                .right_out
+                .as_deref()
+                .map(|p| f32_out(p, geo.1))
+                .transpose()?,
             mask: job
                 .lr_mask
                 .as_deref()
-                .map(|p| TileWriter::create(p, w, h, tiles, SampleType::U8, None, geo))
-                .transpose()?,
+                .map(|p| TileWriter::create(p, w, h, tiles, SampleType::U8, None, geo.0))
+                .transpose()?
+                .map(Sink::File),
         })
     }
 
-    /// Finishes every file (moving it into place).
-    pub fn finish(self) -> Result<()> {
+    /// A disparity and a score plane of `w` x `h` in memory.
+    pub fn memory((w, h): (usize, usize)) -> Self {
+        let plane = || Sink::Memory(Plane::new(w, h, vec![INVALID_DISP; w * h]));
+        Outputs {
+            disp: plane(),
+            score: Some(plane()),
+            right: None,
+            mask: None,
+        }
+    }
+
+    /// Finishes every file (moving it into place); returns the disparity and score planes of an
+    /// in-memory run.
+    pub fn finish(self) -> Result<(Option<Plane>, Option<Plane>)> {
         let Outputs {
             disp,
             score,
             right,
             mask,
         } = self;
-        for wr in [Some(disp), score, right, mask].into_iter().flatten() {
-            wr.finish()?;
+        let disp = disp.finish()?;
+        let score = score.map(Sink::finish).transpose()?.flatten();
+        for s in [right, mask].into_iter().flatten() {
+            s.finish()?;
         }
-        Ok(())
+        Ok((disp, score))
     }
 }
 

@@ -204,28 +204,55 @@ where
     F: FnMut(&Plane, &Plane, Interior) -> Result<(Plane, Plane)>,
     P: FnMut(TileOut) -> Result<()>,
 {
-    let (ya, yb) = plan.context_rows(y0, y1);
-    for (x0, x1) in plan.cols() {
-        let (u0, u1) = plan.window_cols(x0, x1);
-        let l = left.window(u0, u1, ya, yb)?;
-        let r = shifted_window(right, (u0, u1), (ya, yb), shift)?;
-        let (d, s) = model(&l, &r, (x0 - u0, x1 - u0, y0 - ya, y1 - ya))?;
-        let (tw, th) = (x1 - x0, y1 - y0);
-        let mut disp = Vec::with_capacity(tw * th);
-        let mut sigma = Vec::with_capacity(tw * th);
-        for y in y0..y1 {
-            let src = (y - ya) * d.width + (x0 - u0);
-            disp.extend(d.data[src..src + tw].iter().map(|v| v + shift as f32));
-            sigma.extend_from_slice(&s.data[src..src + tw]);
-        }
-        on_tile(TileOut {
-            cols: (x0, x1),
-            rows: (y0, y1),
-            disp: Plane::new(tw, th, disp),
-            sigma: Plane::new(tw, th, sigma),
-        })?;
+    for cols in plan.cols() {
+        on_tile(run_tile(
+            plan,
+            left,
+            right,
+            cols,
+            (y0, y1),
+            shift,
+            &mut model,
+        )?)?;
     }
     Ok(())
+}
+
+/// Runs `model` on the one tile of interior columns [x0, x1) and rows [y0, y1), reading its
+/// window as [`run_band`] does (a distributed run computes its tiles one at a time, anywhere).
+pub fn run_tile<L, R, F>(
+    plan: &Plan,
+    left: &mut L,
+    right: &mut R,
+    (x0, x1): (usize, usize),
+    (y0, y1): (usize, usize),
+    shift: i64,
+    model: &mut F,
+) -> Result<TileOut>
+where
+    L: Window,
+    R: Window,
+    F: FnMut(&Plane, &Plane, Interior) -> Result<(Plane, Plane)>,
+{
+    let (ya, yb) = plan.context_rows(y0, y1);
+    let (u0, u1) = plan.window_cols(x0, x1);
+    let l = left.window(u0, u1, ya, yb)?;
+    let r = shifted_window(right, (u0, u1), (ya, yb), shift)?;
+    let (d, s) = model(&l, &r, (x0 - u0, x1 - u0, y0 - ya, y1 - ya))?;
+    let (tw, th) = (x1 - x0, y1 - y0);
+    let mut disp = Vec::with_capacity(tw * th);
+    let mut sigma = Vec::with_capacity(tw * th);
+    for y in y0..y1 {
+        let src = (y - ya) * d.width + (x0 - u0);
+        disp.extend(d.data[src..src + tw].iter().map(|v| v + shift as f32));
+        sigma.extend_from_slice(&s.data[src..src + tw]);
+    }
+    Ok(TileOut {
+        cols: (x0, x1),
+        rows: (y0, y1),
+        disp: Plane::new(tw, th, disp),
+        sigma: Plane::new(tw, th, sigma),
+    })
 }
 
 #[cfg(test)]

@@ -138,12 +138,36 @@ pub(crate) fn normalise(path: &Path) -> PathBuf {
     out
 }
 
-/// Loads the located library and creates the process's one onnxruntime environment.
+/// The process's onnxruntime environment and the library it was loaded from. ort allows one
+/// environment per process and one library, so a process that runs several models (the Python
+/// binding, a Dask worker) shares this one.
+static SHARED: std::sync::Mutex<Option<(PathBuf, ort::environment::Environment)>> =
+    std::sync::Mutex::new(None);
+
+/// Loads the located library and creates the process's one onnxruntime environment; later calls
+/// with the same library return that environment, and a call naming another library is an error
+/// (the first stays loaded until the process ends).
 ///
 /// onnxruntime's own console logging is turned down to fatal messages: every real error also comes
 /// back as a status that the runner reports in its one error line, and the extra log lines would
 /// break the one-line contract.
 pub fn init(lib: &Located) -> Result<ort::environment::Environment> {
+    // a poisoned lock only means another thread panicked while holding it; the state is a
+    // plain Option that is never left half-written
+    let mut shared = SHARED.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some((path, env)) = shared.as_ref() {
+        if *path == lib.path {
+            return Ok(env.clone());
+        }
+        return Err(Error::OrtLoad {
+            path: lib.path.clone(),
+            reason: format!(
+                "this process already runs onnxruntime from {}, and one library per process \
+                 is all onnxruntime allows",
+                path.display()
+            ),
+        });
+    }
     let builder = ort::init_from(&lib.path).map_err(|e| load_error(&lib.path, e))?;
     let env = builder.with_name("cbem-run").build().map_err(|e| {
         Error::ort(
@@ -155,6 +179,7 @@ pub fn init(lib: &Located) -> Result<ort::environment::Environment> {
         )
     })?;
     env.set_log_level(ort::logging::LogLevel::Fatal);
+    *shared = Some((lib.path.clone(), env.clone()));
     Ok(env)
 }
 

@@ -178,7 +178,7 @@ impl Error {
     }
 
     /// A [`Error::Decode`] for `path`.
-    pub(crate) fn decode(path: &Path, msg: impl Into<String>) -> Self {
+    pub fn decode(path: &Path, msg: impl Into<String>) -> Self {
         Error::Decode {
             path: path.to_path_buf(),
             msg: msg.into(),

@@ -12,6 +12,7 @@ pub mod error;
 pub mod fsutil;
 pub mod io;
 pub mod manifest;
+pub mod mask;
 pub mod metrics;
 pub mod plane;
 pub mod progress;

@@ -2,6 +2,7 @@
 
 use crate::error::{Error, Result};
 use crate::io::tiff::geo::GeoTags;
+use crate::mask::Mask;
 use crate::plane::Plane;
 use std::path::Path;
 
@@ -36,6 +37,12 @@ impl Raster {
     /// location) rather than being replaced: a network fed NaN silently produces NaN
     /// everywhere, and any replacement value would be a guess.
     pub fn intensity(&self, path_for_errors: &Path) -> Result<Plane> {
+        self.intensity_masked(path_for_errors, Mask::default())
+    }
+
+    /// [`Raster::intensity`] with the pixels `mask` flags set to NaN (its marker for no data,
+    /// see docs/DESIGN.md §2.3); with a mask, a NaN pixel counts as no data too.
+    pub fn intensity_masked(&self, path_for_errors: &Path, mask: Mask) -> Result<Plane> {
         let n = self.width * self.height;
         if self.bands == 0 || self.data.len() != n * self.bands {
             return Err(Error::Raster {
@@ -57,6 +64,13 @@ impl Raster {
         let mut first = None;
         for (i, px) in self.data.chunks_exact(self.bands).enumerate() {
             let v = px[..used].iter().sum::<f32>() * inv;
+            if mask.any()
+                && (v.is_nan()
+                    || mask.masks(&px[..used], mask.alpha.and_then(|a| px.get(a).copied())))
+            {
+                out.push(f32::NAN);
+                continue;
+            }
             if !v.is_finite() {
                 bad += 1;
                 first.get_or_insert(i);

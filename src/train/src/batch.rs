@@ -5,7 +5,7 @@
 use crate::config::TrainConfig;
 use crate::error::{Error, Result};
 use candle_core::{Device, Tensor};
-use cbem_core::dataset::augment::{random_crop, PhotometricAug};
+use cbem_core::dataset::augment::{draw_vshift, random_crop, vertical_shift, PhotometricAug};
 use cbem_core::dataset::{list_pairs, load_sample, Format, StereoSample};
 use cbem_core::plane::Plane;
 use rand::{Rng, SeedableRng};
@@ -100,6 +100,10 @@ pub fn make_batch_gt(
         let mut s = random_crop(&data.train[i], cfg.crop, cfg.crop, &mut rng);
         aug.apply(&mut s.left, &mut rng);
         aug.apply(&mut s.right, &mut rng);
+        if cfg.vshift > 0.0 {
+            // drawn only when asked, so that runs without it keep their random stream
+            vertical_shift(&mut s.right, draw_vshift(cfg.vshift, &mut rng));
+        }
         if let Some(dmax) = dmax {
             let gt = s.disp.as_ref().ok_or_else(|| Error::NoGroundTruth {
                 pair: s.name.clone(),

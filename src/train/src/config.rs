@@ -33,6 +33,14 @@ pub struct TrainConfig {
     /// initialisation.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_from: Option<std::path::PathBuf>,
+    /// Largest vertical offset (px) drawn for each right view, uniform in [-vshift, vshift]:
+    /// robustness to the residual vertical parallax of real pairs (docs/DESIGN.md §4.4).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub vshift: f32,
+}
+
+fn is_zero(v: &f32) -> bool {
+    *v == 0.0
 }
 
 impl TrainConfig {
@@ -51,6 +59,7 @@ impl TrainConfig {
             loss: LossConfig::default(),
             supervised: false,
             init_from: None,
+            vshift: 0.0,
         };
         // Crop 128 x batch 4 measured 1.94 s per step of the small cascade on 2 cores (`cbem
         // bench --presets small`), so its 2400 steps take ~80 min: a useful model in one sitting.

@@ -66,9 +66,14 @@ pub struct TrainArgs {
     /// SceneFlow with --format sceneflow) instead of the unsupervised loss.
     #[arg(long)]
     supervised: bool,
-    /// Start from the weights of this run (e.g. a supervised pretraining).
+    /// Start from the weights of this run folder (e.g. a supervised pretraining) or of an
+    /// exported model folder such as models/default.
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Largest random vertical offset (px) of each right view in training (real pairs keep
+    /// about 2.5 px of vertical parallax).
+    #[arg(long)]
+    vshift: Option<f32>,
     /// Run the paper's routine instead of the core alone: any in-order subset of
     /// core,cbem,finetune. --out is then the routine's folder (core/, cbem/, finetune/ inside);
     /// each step resumes where it stopped and finished steps are skipped.
@@ -157,6 +162,9 @@ fn override_schedule(tc: &mut TrainConfig, a: &TrainArgs) {
     }
     if a.init.is_some() {
         tc.init_from = a.init.clone();
+    }
+    if let Some(v) = a.vshift {
+        tc.vshift = v.max(0.0);
     }
 }
 

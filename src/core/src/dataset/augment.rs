@@ -85,16 +85,63 @@ pub(crate) fn gaussian(rng: &mut impl Rng) -> f32 {
 
 impl PhotometricAug {
     /// Applies one random draw of the transform to `plane` in place.
+    ///
+    /// The transform acts on the view divided by its own maximum, then scales back: a GaoFen-7
+    /// 11-bit band stored in 16 bits lies in [0, 0.03] after the full-scale division, where an
+    /// absolute offset of -0.05 or noise of 0.02 would erase it. Dividing by the maximum makes
+    /// the augmentation as strong on such a band as on a full-range 8-bit one (docs/DESIGN.md
+    /// §4.4); on views that reach 1.0 it is the plain transform.
     pub fn apply(&self, plane: &mut Plane, rng: &mut impl Rng) {
         let gain = uniform(rng, self.gain);
         let offset = uniform(rng, self.offset);
         let gamma = uniform(rng, self.gamma).max(1e-3);
         let std = self.noise_std.max(0.0) * rng.random::<f32>();
-        for v in plane.data.iter_mut() {
-            let base = v.clamp(0.0, 1.0).powf(gamma);
-            let n = if std > 0.0 { std * gaussian(rng) } else { 0.0 };
-            *v = (gain * base + offset + n).clamp(0.0, 1.0);
+        let top = plane
+            .data
+            .iter()
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(0f32, f32::max)
+            .min(1.0);
+        if top <= 0.0 {
+            return; // a black view has nothing to jitter
         }
+        for v in plane.data.iter_mut() {
+            let base = (*v / top).clamp(0.0, 1.0).powf(gamma);
+            let n = if std > 0.0 { std * gaussian(rng) } else { 0.0 };
+            *v = top * (gain * base + offset + n).clamp(0.0, 1.0);
+        }
+    }
+}
+
+/// Shifts `plane` down by `dy` pixels (fractional, either sign) with linear interpolation
+/// between rows and the edge rows replicated: the residual vertical parallax of real
+/// epipolar-rectified satellite pairs (-2.5 .. +1.25 px measured on lidar tiles), which the
+/// synthetic pairs lack (docs/DESIGN.md §4.4).
+pub fn vertical_shift(plane: &mut Plane, dy: f32) {
+    if dy == 0.0 || !dy.is_finite() || plane.height == 0 {
+        return;
+    }
+    let (w, h) = (plane.width, plane.height);
+    let src = plane.data.clone();
+    let last = (h - 1) as f32;
+    for y in 0..h {
+        let sy = (y as f32 - dy).clamp(0.0, last);
+        let y0 = sy.floor() as usize;
+        let y1 = (y0 + 1).min(h - 1);
+        let t = sy - y0 as f32;
+        for x in 0..w {
+            plane.data[y * w + x] = (1.0 - t) * src[y0 * w + x] + t * src[y1 * w + x];
+        }
+    }
+}
+
+/// Draws the vertical offset of one right view: uniform in [-max, max], 0 when `max` is 0.
+pub fn draw_vshift(max: f32, rng: &mut impl Rng) -> f32 {
+    if max > 0.0 {
+        uniform(rng, (-max, max))
+    } else {
+        0.0
     }
 }
 
@@ -167,6 +214,39 @@ mod tests {
         let mut p = base.clone();
         id.apply(&mut p, &mut ChaCha8Rng::seed_from_u64(3));
         assert_eq!(p, base);
+    }
+
+    #[test]
+    fn photometric_is_scale_invariant() {
+        // An 11-bit band in 16 bits and the same band at full range get the same jitter.
+        let aug = PhotometricAug::default();
+        let full = Plane::new(64, 4, (0..256).map(|i| i as f32 / 255.0).collect());
+        let mut dim = full.clone();
+        dim.data.iter_mut().for_each(|v| *v *= 2047.0 / 65535.0);
+        let (mut a, mut b) = (full.clone(), dim.clone());
+        aug.apply(&mut a, &mut ChaCha8Rng::seed_from_u64(4));
+        aug.apply(&mut b, &mut ChaCha8Rng::seed_from_u64(4));
+        let k = 2047.0 / 65535.0;
+        for (x, y) in a.data.iter().zip(&b.data) {
+            assert!((x * k - y).abs() < 1e-6, "{x} {y}");
+        }
+        // and the dim band keeps its structure: not flattened to zeros by the offset
+        assert!(b.data.iter().filter(|v| **v > 0.0).count() > 200);
+    }
+
+    #[test]
+    fn vertical_shift_moves_rows() {
+        let mut p = Plane::new(3, 5, (0..15).map(|i| (i / 3) as f32).collect());
+        vertical_shift(&mut p, 1.0);
+        assert_eq!(p.get(1, 0), 0.0); // edge row replicated
+        assert_eq!(p.get(1, 3), 2.0);
+        let mut q = Plane::new(3, 5, (0..15).map(|i| (i / 3) as f32).collect());
+        vertical_shift(&mut q, -0.5);
+        assert!((q.get(0, 1) - 1.5).abs() < 1e-6);
+        assert_eq!(q.get(0, 4), 4.0);
+        let mut r = q.clone();
+        vertical_shift(&mut r, 0.0);
+        assert_eq!(r, q);
     }
 
     #[test]

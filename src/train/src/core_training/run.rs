@@ -38,6 +38,32 @@ pub fn build_model(cfg: &ModelConfig) -> Result<(VarMap, CoreModel)> {
     Ok((vm, model))
 }
 
+/// The architecture and weights to start a run from: a run folder (its final weights, else its
+/// newest checkpoint), or an exported model folder (`model.json` + `core.safetensors`, e.g.
+/// `models/default`), so that a shipped model can seed training on a new domain.
+pub fn load_init(init: &Path) -> Result<(ModelConfig, VarMap)> {
+    use cbem_core::contract::files as model_files;
+    if !init.join(files::CONFIG).is_file() && init.join(model_files::MANIFEST).is_file() {
+        let m = cbem_core::manifest::Manifest::load(init)?;
+        let model: ModelConfig =
+            serde_json::from_value(m.config["model"].clone()).map_err(|source| {
+                cbem_core::Error::Json {
+                    path: init.join(model_files::MANIFEST),
+                    source,
+                }
+            })?;
+        let weights = m
+            .weights
+            .as_ref()
+            .map_or(model_files::CORE_WEIGHTS, |w| &w.file);
+        let (mut vm, _) = build_model(&model)?;
+        load_weights(&mut vm, &init.join(weights))?;
+        return Ok((model, vm));
+    }
+    let (rc, vm, _) = load_run(init)?;
+    Ok((rc.model, vm))
+}
+
 /// Loads a trained model from a run folder (final weights, else the newest checkpoint).
 pub fn load_run(run: &Path) -> Result<(RunConfig, VarMap, CoreModel)> {
     let folder = RunFolder::new(run);

@@ -4,7 +4,7 @@
 
 use crate::batch::{make_batch, make_batch_gt, TrainData};
 use crate::core_training::loss::forward_loss;
-use crate::core_training::run::{build_model, load_run, RunConfig};
+use crate::core_training::run::{build_model, load_init, RunConfig};
 use crate::core_training::validate::validate;
 use crate::error::{Error, Result};
 use crate::run::{self, files, save_tensors, var_tensors, RunFolder, Session, Start};
@@ -87,14 +87,14 @@ fn init_weights(rc: &RunConfig, vm: &VarMap) -> Result<()> {
     let Some(init) = &rc.train.init_from else {
         return Ok(());
     };
-    let (irc, ivm, _) = load_run(init)?;
+    let (imodel, ivm) = load_init(init)?;
     // A core trained without the full-resolution refinement may seed one with it: the shared
     // weights are copied and the refinement starts as the identity.
     let mut base = rc.model.clone();
-    if irc.model.full_refine.is_none() {
+    if imodel.full_refine.is_none() {
         base.full_refine = None;
     }
-    if irc.model != base {
+    if imodel != base {
         return Err(Error::InitMismatch { run: init.clone() });
     }
     let src: HashMap<String, Var> = named_vars(&ivm).into_iter().collect();

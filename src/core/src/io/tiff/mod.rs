@@ -1,6 +1,7 @@
 //! TIFF, the scene format: whole-image decoding and writing, the streaming window reader, the
 //! streaming strip and tile writers, and the GeoTIFF tags they all carry.
 
+pub(crate) mod chunks;
 pub(crate) mod color;
 pub(crate) mod decode;
 pub mod geo;

@@ -7,20 +7,19 @@
 //! counterpart with the same conventions (intensity normalisation, GeoTIFF tags, accepted
 //! colour types).
 
+pub use super::chunks::STRIP_LOOKAHEAD;
+use super::chunks::{tiff_err, Facts, TiffChunks};
 use super::color::{bands_and_bits, bit_depth};
 use super::geo::{read_geo, GeoTags};
-use crate::contract::{full_scale, INTENSITY_BANDS};
 use crate::error::{Error, Result};
+use crate::mask::Mask;
 use crate::plane::Plane;
+use crate::raster::Raster;
 use std::fs::File;
 use std::io::{BufReader, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
-use tiff::decoder::{ChunkType, Decoder, DecodingResult, Limits};
+use tiff::decoder::{Decoder, Limits};
 use tiff::tags::Tag;
-
-fn tiff_err(path: &Path, e: tiff::TiffError) -> Error {
-    Error::tiff_decode(path, e, "a TIFF chunk exceeds the decoding limit")
-}
 
 /// Scene-wide facts from one streaming pass over a view.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -29,6 +28,10 @@ pub struct ScanStats {
     pub mean: f64,
     /// Standard deviation of the intensity over the finite pixels.
     pub std: f64,
+    /// Pixels the view's mask flags (no-data value or alpha 0), left out of both statistics.
+    pub masked: u64,
+    /// Pixels that count.
+    pub valid: u64,
 }
 
 /// A view that yields intensity windows on demand.
@@ -54,48 +57,14 @@ pub struct Source {
     pub bit_depth: u8,
     /// GeoTIFF tags of the file, if any.
     pub geo: Option<GeoTags>,
+    /// Which pixels hold no data: they come out of [`Source::window`] as NaN.
+    pub mask: Mask,
     kind: Kind,
 }
-
-/// Columns kept on either side of a window from a decoded strip, so that the next windows of a
-/// left-to-right (or right-to-left) sweep find their columns without decoding the strip again.
-pub const STRIP_LOOKAHEAD: usize = 1024;
 
 enum Kind {
     Memory(Plane),
     Tiff(Box<TiffChunks>),
-}
-
-struct TiffChunks {
-    dec: Decoder<BufReader<File>>,
-    chunk_w: usize,
-    chunk_h: usize,
-    across: usize,
-    planar: bool,
-    chunks_per_plane: usize,
-    /// Decoded chunk parts that overlap the last window.
-    cache: Vec<Cached>,
-}
-
-/// Intensity of columns [x0, x1) and rows [y0, y1) of chunk (cx, cy), in image coordinates.
-struct Cached {
-    cx: usize,
-    cy: usize,
-    x0: usize,
-    x1: usize,
-    y0: usize,
-    y1: usize,
-    data: Vec<f32>,
-}
-
-/// The view's fixed facts that decoding needs, passed to avoid borrowing the whole `Source`.
-#[derive(Clone, Copy)]
-struct Facts<'a> {
-    path: &'a Path,
-    w: usize,
-    h: usize,
-    bands: usize,
-    bits: u8,
 }
 
 impl Source {
@@ -122,10 +91,22 @@ impl Source {
         Source::open_tiff(path, file)
     }
 
-    /// PNG has no random access worth the name: decoded whole, kept as intensity.
+    /// PNG has no random access worth the name: decoded whole, kept as intensity. A 4th band
+    /// of a PNG is always alpha.
     fn open_png(path: &Path) -> Result<Source> {
         let raster = crate::io::read::read_raster(path)?;
-        let plane = raster.intensity(path)?;
+        let mask = Mask {
+            nodata: None,
+            alpha: (raster.bands == 4).then_some(3),
+        };
+        Source::from_raster(path, raster, mask)
+    }
+
+    /// A view held in memory (a decoded PNG, or an array handed over by a binding), converted
+    /// to intensity with the same normalisation as a file, with the pixels `mask` flags as NaN.
+    /// `path` only names the view in errors.
+    pub fn from_raster(path: &Path, raster: Raster, mask: Mask) -> Result<Source> {
+        let plane = raster.intensity_masked(path, mask)?;
         Ok(Source {
             path: path.to_path_buf(),
             width: raster.width,
@@ -133,6 +114,7 @@ impl Source {
             bands: raster.bands,
             bit_depth: raster.bit_depth,
             geo: raster.geo,
+            mask,
             kind: Kind::Memory(plane),
         })
     }
@@ -158,6 +140,7 @@ impl Source {
             .unwrap_or(1)
             == 2
             && bands > 1;
+        let mask = tiff_mask(path, &mut dec, bands)?;
         let chunks = TiffChunks::new(path, dec, (width, height), bands, planar, file_len)?;
         let mut chunks = Box::new(chunks);
         let geo = read_geo(path, &mut chunks.dec)?;
@@ -168,6 +151,7 @@ impl Source {
             bands,
             bit_depth,
             geo,
+            mask,
             kind: Kind::Tiff(chunks),
         })
     }
@@ -196,6 +180,7 @@ impl Source {
             h: self.height,
             bands: self.bands,
             bits: self.bit_depth,
+            mask: self.mask,
         };
         match &mut self.kind {
             Kind::Memory(p) => {
@@ -238,6 +223,9 @@ impl Source {
     pub fn scan(&mut self) -> Result<ScanStats> {
         let (mut sum, mut sq, mut n) = (0.0f64, 0.0f64, 0u64);
         let (mut bad, mut first): (usize, Option<(usize, usize)>) = (0, None);
+        // with a mask, NaN is its marker (a float view's own NaN pixels count as no data then)
+        let masking = self.mask.any();
+        let mut masked = 0u64;
         let mut visit = |data: &[f32], width: usize, x0: usize, y0: usize| {
             for (i, &v) in data.iter().enumerate() {
                 if v.is_finite() {
@@ -245,6 +233,8 @@ impl Source {
                     sum += v;
                     sq += v * v;
                     n += 1;
+                } else if masking && v.is_nan() {
+                    masked += 1;
                 } else {
                     bad += 1;
                     let at = (y0 + i / width, x0 + i % width);
@@ -260,6 +250,7 @@ impl Source {
             h: self.height,
             bands: self.bands,
             bits: self.bit_depth,
+            mask: self.mask,
         };
         match &mut self.kind {
             Kind::Memory(p) => visit(&p.data, p.width, 0, 0),
@@ -290,242 +281,35 @@ impl Source {
         Ok(ScanStats {
             mean,
             std: var.sqrt(),
+            masked,
+            valid: n,
         })
     }
 }
 
-impl TiffChunks {
-    /// Reads the chunk layout and checks that it matches the image and that every chunk lies
-    /// inside the file's `file_len` bytes.
-    fn new(
-        path: &Path,
-        mut dec: Decoder<BufReader<File>>,
-        (width, height): (usize, usize),
-        bands: usize,
-        planar: bool,
-        file_len: u64,
-    ) -> Result<TiffChunks> {
-        let (offsets_tag, counts_tag) = match dec.get_chunk_type() {
-            ChunkType::Strip => (Tag::StripOffsets, Tag::StripByteCounts),
-            ChunkType::Tile => (Tag::TileOffsets, Tag::TileByteCounts),
-        };
-        let offsets = dec
-            .find_tag_unsigned_vec::<u64>(offsets_tag)
-            .map_err(|e| tiff_err(path, e))?
-            .unwrap_or_default();
-        let counts = dec
-            .find_tag_unsigned_vec::<u64>(counts_tag)
-            .map_err(|e| tiff_err(path, e))?
-            .unwrap_or_default();
-        let (cw, ch) = dec.chunk_dimensions();
-        let (chunk_w, chunk_h) = (cw as usize, ch as usize);
-        if chunk_w == 0 || chunk_h == 0 {
-            return Err(Error::decode(path, "zero chunk size"));
+/// A TIFF view's mask: the GDAL_NODATA tag, and an alpha band where ExtraSamples says the 4th
+/// sample is alpha (1 associated, 2 unassociated; 0 "unspecified" is data, e.g. NIR).
+fn tiff_mask<R: std::io::Read + Seek>(
+    path: &Path,
+    dec: &mut Decoder<R>,
+    bands: usize,
+) -> Result<Mask> {
+    let nodata = match dec
+        .find_tag(Tag::GdalNodata)
+        .map_err(|e| tiff_err(path, e))?
+    {
+        None => None,
+        Some(v) => {
+            let text = v.into_string().map_err(|e| tiff_err(path, e))?;
+            Some(Mask::parse_nodata(path, &text)?)
         }
-        let across = width.div_ceil(chunk_w);
-        let chunks_per_plane = across * height.div_ceil(chunk_h);
-        let want = chunks_per_plane * if planar { bands } else { 1 };
-        if offsets.len() != want || counts.len() != want {
-            return Err(Error::decode(
-                path,
-                format!(
-                    "{} chunk offsets and {} byte counts, the layout needs {want}",
-                    offsets.len(),
-                    counts.len()
-                ),
-            ));
-        }
-        for (i, (o, c)) in offsets.iter().zip(&counts).enumerate() {
-            if o.saturating_add(*c) > file_len {
-                return Err(Error::decode(
-                    path,
-                    format!(
-                        "truncated file: chunk {i} ends at byte {} but the file has {file_len}",
-                        o.saturating_add(*c)
-                    ),
-                ));
-            }
-        }
-        Ok(TiffChunks {
-            dec,
-            chunk_w,
-            chunk_h,
-            across,
-            planar,
-            chunks_per_plane,
-            cache: Vec::new(),
-        })
-    }
-
-    fn window(
-        &mut self,
-        f: Facts<'_>,
-        x0: usize,
-        x1: usize,
-        y0: usize,
-        y1: usize,
-    ) -> Result<Plane> {
-        let (cw, ch) = (self.chunk_w, self.chunk_h);
-        // The columns of chunk cx this window needs.
-        let need = |cx: usize| (x0.max(cx * cw), x1.min((cx + 1) * cw));
-        self.cache.retain(|c| {
-            let (a, b) = need(c.cx);
-            c.y0 < y1 && y0 < c.y1 && a < b && c.x0 <= a && b <= c.x1
-        });
-        let (ww, wh) = (x1 - x0, y1 - y0);
-        let mut out = vec![0.0f32; ww * wh];
-        for cy in y0 / ch..=(y1 - 1) / ch {
-            for cx in x0 / cw..=(x1 - 1) / cw {
-                let slot = match self.cache.iter().position(|c| c.cx == cx && c.cy == cy) {
-                    Some(s) => s,
-                    None => {
-                        let keep = (
-                            x0.saturating_sub(STRIP_LOOKAHEAD),
-                            (x1 + STRIP_LOOKAHEAD).min(f.w),
-                        );
-                        let c = self.decode_chunk(f, cx, cy, keep)?;
-                        self.cache.push(c);
-                        self.cache.len() - 1
-                    }
-                };
-                let c = &self.cache[slot];
-                let (a, b) = need(cx);
-                let cwid = c.x1 - c.x0;
-                for y in y0.max(c.y0)..y1.min(c.y1) {
-                    let src = (y - c.y0) * cwid + (a - c.x0);
-                    let dst = (y - y0) * ww + (a - x0);
-                    out[dst..dst + (b - a)].copy_from_slice(&c.data[src..src + (b - a)]);
-                }
-            }
-        }
-        Ok(Plane {
-            width: ww,
-            height: wh,
-            data: out,
-        })
-    }
-
-    /// Decodes chunk (cx, cy) (a strip, or a tile) into intensity, keeping only the columns in
-    /// `keep` (clipped to the chunk).
-    fn decode_chunk(
-        &mut self,
-        f: Facts<'_>,
-        cx: usize,
-        cy: usize,
-        keep: (usize, usize),
-    ) -> Result<Cached> {
-        let path = f.path;
-        let cx0 = cx * self.chunk_w;
-        let y0 = cy * self.chunk_h;
-        let nrows = self.chunk_h.min(f.h - y0);
-        let (k0, k1) = (keep.0.max(cx0), keep.1.min(cx0 + self.chunk_w).min(f.w));
-        if k0 >= k1 {
-            return Err(Error::ChunkColumns {
-                cx,
-                cy,
-                x0: keep.0,
-                x1: keep.1,
-            });
-        }
-        let cols = k1 - k0;
-        let used = f.bands.min(INTENSITY_BANDS);
-        let scale = full_scale(f.bits);
-        let mut out = vec![0.0f32; nrows * cols];
-        let planes = if self.planar { used } else { 1 };
-        let spp = if self.planar { 1 } else { f.bands };
-        let take = if self.planar { 1 } else { used };
-        for p in 0..planes {
-            let idx = p * self.chunks_per_plane + cy * self.across + cx;
-            let idx32 = u32::try_from(idx).map_err(|_| Error::decode(path, "too many chunks"))?;
-            let (dw, dh) = self
-                .dec
-                .image_chunk_data_dims(idx32)
-                .map_err(|e| tiff_err(path, e))?;
-            let data = self.dec.read_chunk(idx32).map_err(|e| tiff_err(path, e))?;
-            // The decoder strips tile padding: rows are `dw` pixels apart.
-            let rows = dh.min(nrows);
-            let (c0, c1) = (k0 - cx0, (k1 - cx0).min(dw));
-            let short = || {
-                Error::decode(
-                    path,
-                    format!("chunk {idx} decoded short or with an unexpected sample type"),
-                )
-            };
-            match &data {
-                DecodingResult::U8(v) => {
-                    accumulate(v, f32::from, &mut out, cols, rows, dw, (c0, c1), spp, take)
-                }
-                DecodingResult::U16(v) => {
-                    accumulate(v, f32::from, &mut out, cols, rows, dw, (c0, c1), spp, take)
-                }
-                DecodingResult::F32(v) => {
-                    accumulate(v, |s| s, &mut out, cols, rows, dw, (c0, c1), spp, take)
-                }
-                _ => None,
-            }
-            .ok_or_else(short)?;
-        }
-        let inv = 1.0 / (scale * used as f32);
-        for v in &mut out {
-            *v *= inv;
-        }
-        Ok(Cached {
-            cx,
-            cy,
-            x0: k0,
-            x1: k1,
-            y0,
-            y1: y0 + nrows,
-            data: out,
-        })
-    }
-}
-
-/// Adds the first `take` samples of every pixel in columns [c0, c1) of the first `rows` rows of
-/// a decoded chunk (`dw` pixels a row, `spp` samples a pixel) to `out` (`cols` a row, column c0
-/// first). `None` if the chunk is shorter than its dimensions say.
-#[allow(clippy::too_many_arguments)] // a chunk's layout, spelled out
-fn accumulate<T: Copy>(
-    v: &[T],
-    conv: impl Fn(T) -> f32,
-    out: &mut [f32],
-    cols: usize,
-    rows: usize,
-    dw: usize,
-    (c0, c1): (usize, usize),
-    spp: usize,
-    take: usize,
-) -> Option<()> {
-    for yy in 0..rows {
-        for xx in c0..c1 {
-            let base = (yy * dw + xx) * spp;
-            let px = v.get(base..base + take)?;
-            let mut s = 0.0f32;
-            for &b in px {
-                s += conv(b);
-            }
-            out[yy * cols + xx - c0] += s;
-        }
-    }
-    Some(())
-}
-
-/// The decoder's data dimensions of a chunk without its panicking accessor.
-trait ChunkDims {
-    fn image_chunk_data_dims(&mut self, idx: u32) -> tiff::TiffResult<(usize, usize)>;
-}
-
-impl ChunkDims for Decoder<BufReader<File>> {
-    fn image_chunk_data_dims(&mut self, idx: u32) -> tiff::TiffResult<(usize, usize)> {
-        let (cw, ch) = self.chunk_dimensions();
-        let (w, h) = self.dimensions()?;
-        let (cw, ch, w, h) = (cw as usize, ch as usize, w as usize, h as usize);
-        let across = w.div_ceil(cw);
-        let per_plane = across * h.div_ceil(ch);
-        let i = idx as usize % per_plane.max(1);
-        let (cx, cy) = (i % across, i / across);
-        Ok((cw.min(w - cx * cw), ch.min(h - cy * ch)))
-    }
+    };
+    let extra = dec
+        .find_tag_unsigned_vec::<u16>(Tag::ExtraSamples)
+        .map_err(|e| tiff_err(path, e))?
+        .unwrap_or_default();
+    let alpha = (bands == 4 && matches!(extra.first(), Some(1 | 2))).then_some(3);
+    Ok(Mask { nodata, alpha })
 }
 
 #[cfg(test)]

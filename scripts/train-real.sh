@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# The paper's routine on real imagery: the shipped synthetic-trained model (models/default) as
+# the pretraining, then unsupervised core training on the real unlabelled WorldView-3 (US3D) and
+# GaoFen-7 (WHU-Stereo) pairs of ../shared/data, CBEM on labelled pairs of another domain, and
+# the CBEM-masked fine-tuning on the real pairs again. docs/DESIGN.md §6.5 says why each choice.
+#
+#   REAL_DATA=../shared/data bash scripts/train-real.sh     # outputs in runs/real/
+#
+# The imagery is never copied into the repository: runs/ is ignored and the data folder below
+# holds symbolic links. Three pairs (one Jacksonville, one Omaha, one GaoFen-7) are held out for
+# validation: their names sort last, and the trainer holds out the last tenth (rounded up: 3 of
+# 21) of the sorted pairs. Every step resumes where it stopped: run the script again after a
+# kill. RAYON_NUM_THREADS sets the thread count (all cores when unset).
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+SRC="$(cd "${REAL_DATA:-../shared/data}" && pwd)"
+OUT="${REAL_OUT:-runs/real}"
+US3D="$SRC/us3d-unlabelled"
+WHU="$SRC/whu-gf7-unlabelled"
+for d in "$US3D" "$WHU/left" "$WHU/right"; do
+    [ -d "$d" ] || { echo "train-real: missing data folder $d" >&2; exit 2; }
+done
+bash scripts/setup-ort.sh
+cargo build --release --locked -p cbem -p cbem-runner
+CBEM=target/release/cbem
+
+# held-out pairs: sorted last by a "zval-" prefix
+HELD=" JAX_068_022_009 OMA212_039_037 KM_251 "
+D="$OUT/data/real"
+mkdir -p "$D/left" "$D/right"
+link() { # name left right
+    local n="$1"
+    case "$HELD" in *" ${n#*-} "*) n="zval-$n" ;; esac
+    ln -sfn "$2" "$D/left/$n.tif"
+    ln -sfn "$3" "$D/right/$n.tif"
+}
+for l in "$US3D"/*_LEFT_RGB.tif; do
+    b="$(basename "$l" _LEFT_RGB.tif)"
+    link "wv3-$b" "$l" "$US3D/${b}_RIGHT_RGB.tif"
+done
+for l in "$WHU"/left/*_left_*.tiff; do
+    f="$(basename "$l" .tiff)"
+    b="${f/_left_/_}"
+    link "gf7-$b" "$l" "$WHU/right/${f/_left_/_right_}.tiff"
+done
+if [ ! -f "$OUT/data/labelled-b/synth.json" ]; then
+    "$CBEM" synth --out "$OUT/data/labelled-b" --pairs 24 --size 256 --seed 2001 --domain city-b
+fi
+
+start=$(date +%s)
+# Fine-tuning a trained core: a tenth of the synthetic run's learning rate, the appearance term
+# at full resolution and the occlusion mask from the first step (both were on at the end of the
+# synthetic run), vertical offsets of up to 1 px on top of the pairs' own parallax.
+"$CBEM" train --stages core,cbem,finetune --preset small --seed 7 \
+    --init models/default --data "$D" --format folder \
+    --steps "${REAL_STEPS:-1200}" --epoch-steps 100 --lr 2e-4 \
+    --full-res-from 0 --occlusion-from 0 --vshift 1.0 \
+    --labelled "$OUT/data/labelled-b" --out "$OUT/run" --export "$OUT/model" "$@"
+"$CBEM" export --run "$OUT/run/core" --out "$OUT/model-core"
+echo "train-real: $(( $(date +%s) - start ))s this session"
