@@ -2,7 +2,7 @@
 # The paper's routine on real imagery: the shipped synthetic-trained model (models/default) as
 # the pretraining, then unsupervised core training on the real unlabelled WorldView-3 (US3D) and
 # GaoFen-7 (WHU-Stereo) pairs of ../shared/data, CBEM on labelled pairs of another domain, and
-# the CBEM-masked fine-tuning on the real pairs again. docs/DESIGN.md §6.5 says why each choice.
+# the CBEM-masked fine-tuning on the real pairs again. docs/DESIGN.md §6.1 says why each choice.
 #
 #   REAL_DATA=../shared/data bash scripts/train-real.sh     # outputs in runs/real/
 #

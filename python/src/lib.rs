@@ -21,6 +21,9 @@ use pyo3::types::{PyDict, PyType};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
+/// A (disparity, score) pair of float32 H x W arrays.
+type Pair<'py> = (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>);
+
 /// Python's names for what the runner's messages refer to: the keyword arguments.
 struct Keywords;
 
@@ -286,7 +289,7 @@ impl NativeModel {
         tile: Option<usize>,
         margin: Option<usize>,
         lr_fill: bool,
-    ) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>)> {
+    ) -> PyResult<Pair<'py>> {
         let s = settings(
             py, min_disp, max_disp, scales, wmf_radius, tile, margin, lr_fill,
         )?;
@@ -328,7 +331,7 @@ impl NativeModel {
         wmf_radius: Option<usize>,
         margin: Option<usize>,
         lr_fill: bool,
-    ) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>)> {
+    ) -> PyResult<Pair<'py>> {
         let s = settings(
             py,
             min_disp,

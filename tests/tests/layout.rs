@@ -3,7 +3,8 @@
 //!   files in the import graph; a `mod.rs` re-exporting a child counts as importing it, so a
 //!   child that imports through its parent's re-exports closes a cycle);
 //! - library files stay under 800 lines;
-//! - the runner and the candle-free core never depend on candle or on the crates built on it.
+//! - the runner, the Python binding and the candle-free core never depend on candle or on the
+//!   crates built on it.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -20,6 +21,7 @@ const CRATES: &[&str] = &[
     "src/train/src",
     "src/cli/src",
     "runner/src",
+    "python/src",
     "tests/src",
 ];
 
@@ -351,7 +353,7 @@ fn the_runner_and_the_core_never_depend_on_candle() {
         "cbem-train",
         "cbem",
     ];
-    for krate in ["runner", "src/core"] {
+    for krate in ["runner", "src/core", "python"] {
         let deps = dependencies(&root.join(krate).join("Cargo.toml"));
         assert!(!deps.is_empty(), "{krate}: no dependencies parsed");
         let bad: Vec<_> = deps

@@ -26,7 +26,7 @@ use std::path::Path;
 /// writes.
 pub enum Sink {
     /// A tiled TIFF, moved into place by [`Outputs::finish`].
-    File(TileWriter),
+    File(Box<TileWriter>),
     /// A full-size plane.
     Memory(Plane),
 }
@@ -88,7 +88,7 @@ impl Outputs {
         let tiles = (tiff_tile(plan.tile, w), tiff_tile(plan.tile, h));
         let f32_out = |p: &Path, geo| {
             TileWriter::create(p, w, h, tiles, SampleType::F32, Some(NODATA_TEXT), geo)
-                .map(Sink::File)
+                .map(|t| Sink::File(Box::new(t)))
         };
         Ok(Outputs {
             disp: f32_out(&job.out, geo.0)?,
@@ -107,7 +107,7 @@ impl Outputs {
                 .as_deref()
                 .map(|p| TileWriter::create(p, w, h, tiles, SampleType::U8, None, geo.0))
                 .transpose()?
-                .map(Sink::File),
+                .map(|t| Sink::File(Box::new(t))),
         })
     }
 

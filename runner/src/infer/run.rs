@@ -455,7 +455,7 @@ fn predict_tile(
     st: Option<(ViewStats, ViewStats)>,
     interior: Interior,
 ) -> Result<(Plane, Plane, bool)> {
-    // masked pixels take the view's mean: standardised, they are 0 (docs/DESIGN.md §2.3)
+    // masked pixels take the view's mean: standardised, they are 0 (docs/DESIGN.md §2.6)
     let filled = setup.masked.then(|| {
         let mean = |p: &Plane, s: Option<f32>| s.unwrap_or_else(|| valid_mean(p));
         (

@@ -1,7 +1,7 @@
 //! Which pixels of a view hold no data: a GDAL no-data value (the GDAL_NODATA tag, or one given
 //! by a caller) and an alpha band. Masked pixels become NaN in the intensity plane, the runner's
 //! one marker for them: they stay out of the scene statistics, are filled before the network
-//! sees them and come out invalid (docs/DESIGN.md §2.3).
+//! sees them and come out invalid (docs/DESIGN.md §2.6).
 
 use crate::error::{Error, Result};
 use std::path::Path;

@@ -41,7 +41,7 @@ impl Raster {
     }
 
     /// [`Raster::intensity`] with the pixels `mask` flags set to NaN (its marker for no data,
-    /// see docs/DESIGN.md §2.3); with a mask, a NaN pixel counts as no data too.
+    /// see docs/DESIGN.md §2.6); with a mask, a NaN pixel counts as no data too.
     pub fn intensity_masked(&self, path_for_errors: &Path, mask: Mask) -> Result<Plane> {
         let n = self.width * self.height;
         if self.bands == 0 || self.data.len() != n * self.bands {

@@ -34,7 +34,7 @@ pub struct TrainConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_from: Option<std::path::PathBuf>,
     /// Largest vertical offset (px) drawn for each right view, uniform in [-vshift, vshift]:
-    /// robustness to the residual vertical parallax of real pairs (docs/DESIGN.md §4.4).
+    /// robustness to the residual vertical parallax of real pairs (docs/DESIGN.md §4.1).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub vshift: f32,
 }

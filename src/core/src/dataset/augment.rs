@@ -117,7 +117,7 @@ impl PhotometricAug {
 /// Shifts `plane` down by `dy` pixels (fractional, either sign) with linear interpolation
 /// between rows and the edge rows replicated: the residual vertical parallax of real
 /// epipolar-rectified satellite pairs (-2.5 .. +1.25 px measured on lidar tiles), which the
-/// synthetic pairs lack (docs/DESIGN.md §4.4).
+/// synthetic pairs lack (docs/DESIGN.md §4.1).
 pub fn vertical_shift(plane: &mut Plane, dy: f32) {
     if dy == 0.0 || !dy.is_finite() || plane.height == 0 {
         return;
