@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Any, Optional, Sequence, Tuple, Union
 
@@ -76,7 +77,12 @@ class Model:
 
     def __init__(self, path: Optional[PathLike] = None, threads: Optional[int] = None):
         folder = Path(path) if path is not None else default_model_path()
-        n = _default_threads() if threads is None else int(threads)
+        cores = _default_threads()
+        n = cores if threads is None else int(threads)
+        if n > cores:
+            # more onnxruntime threads than cores only contend
+            warnings.warn(f"threads={n} capped at the {cores} available core(s)", stacklevel=2)
+            n = cores
         self._native = _native.NativeModel(str(folder), str(library_path()), n)
 
     @property

@@ -309,6 +309,7 @@ impl NativeModel {
             m.match_views(views, &s)
         };
         let out = py.detach(run).map_err(|e| py_err(py, e))?;
+        warn_all(py, &out.report.warnings)?;
         Ok((to_array(py, out.disp)?, to_array(py, out.score)?))
     }
 
@@ -393,8 +394,20 @@ impl NativeModel {
                 m.infer(&job)
             })
             .map_err(|e| py_err(py, e))?;
+        warn_all(py, &report.warnings)?;
         serde_json::to_string(&report).map_err(|e| input_err(py, format!("report: {e}")))
     }
+}
+
+/// The runner's warnings about a pair as Python `UserWarning`s (what the CLI prints on stderr).
+fn warn_all(py: Python<'_>, warnings: &[String]) -> PyResult<()> {
+    let category = py.get_type::<pyo3::exceptions::PyUserWarning>();
+    for w in warnings {
+        let msg = std::ffi::CString::new(w.replace('\0', " "))
+            .map_err(|e| input_err(py, format!("warning text: {e}")))?;
+        PyErr::warn(py, category.as_any(), &msg, 2)?;
+    }
+    Ok(())
 }
 
 /// A plane as an H x W float32 array.

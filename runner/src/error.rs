@@ -50,6 +50,13 @@ pub enum ParamProblem {
     NeedsFilter,
     /// An empty list.
     Empty,
+    /// One graph run with this value needs more memory than the process can get.
+    Memory {
+        /// Estimated need, MiB (a lower bound).
+        need_mib: u64,
+        /// Available, MiB.
+        avail_mib: u64,
+    },
 }
 
 /// Where an explicitly named onnxruntime library path came from.
@@ -89,6 +96,9 @@ pub enum OutputProblem {
     SameFileAs(OutputKind),
     /// It would overwrite one of the run's inputs.
     OverwritesInput,
+    /// It exists and is not a regular file (a FIFO, a device node, a symbolic link, a socket),
+    /// which the rename into place would replace.
+    NotRegular(&'static str),
 }
 
 /// A requested disparity range that cannot be searched.
@@ -114,6 +124,13 @@ pub enum RangeError {
         model: (f32, f32),
         /// The whole-pixel shift tried.
         shift: i64,
+    },
+    /// A range with an end farther from 0 than the scene is wide: no pixel can match there.
+    OutsideScene {
+        /// Requested [min, max).
+        range: (f32, f32),
+        /// Scene width.
+        width: usize,
     },
     /// An evaluation range with minimum not below maximum.
     EvalEmpty {
@@ -409,6 +426,11 @@ fn param_message(names: &dyn Naming, param: Param, problem: ParamProblem) -> Str
             names.param(Param::FilterRadius)
         ),
         ParamProblem::Empty => format!("{p} list is empty"),
+        ParamProblem::Memory { need_mib, avail_mib } => format!(
+            "{p} needs at least {:.1} GiB for one graph run but {:.1} GiB are available; use a smaller {p}",
+            need_mib as f64 / 1024.0,
+            avail_mib as f64 / 1024.0
+        ),
     }
 }
 
@@ -429,6 +451,12 @@ fn range_fact(e: &RangeError) -> String {
             shift,
         } => format!(
             "disparity range [{a}, {b}) does not fit the model's [{mmin}, {mmax}) after a whole-pixel shift of {shift}; make it at least 1 px narrower"
+        ),
+        RangeError::OutsideScene {
+            range: (a, b),
+            width,
+        } => format!(
+            "disparity range [{a}, {b}) reaches beyond the scene's width of {width} px, where no pixel can match"
         ),
         RangeError::EvalEmpty { range: (a, b) } => format!("evaluated range [{a}, {b}) is empty"),
     }
@@ -454,6 +482,10 @@ fn output_message(
             format!("{what} and {} name the same file", names.output(*other))
         }
         OutputProblem::OverwritesInput => format!("{what} would overwrite an input"),
+        OutputProblem::NotRegular(kind) => format!(
+            "{what} {} exists and is {kind}; outputs replace only regular files",
+            path.display()
+        ),
     }
 }
 

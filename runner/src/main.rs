@@ -8,6 +8,12 @@ fn main() -> ExitCode {
         Ok(cli) => cli,
         Err(e) => return cbem_core::cli::clap_exit(e, "cbem-run"),
     };
+    // an interrupted run removes its temporary outputs (docs/DESIGN.md §2.2)
+    if let Err(e) = cbem_core::fsutil::remove_temps_on_signals() {
+        eprintln!(
+            "warning: cannot watch for signals ({e}); an interrupted run may leave temporary files"
+        );
+    }
     match cbem_runner::cli::run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

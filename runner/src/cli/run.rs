@@ -17,6 +17,9 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Infer(a) => {
             let report = infer(&a, ort_lib, threads, !cli.json)?;
+            for w in &report.warnings {
+                eprintln!("warning: {w}");
+            }
             print_report(&report, cli.json, InferReport::text)
         }
         Command::Eval(a) => {
@@ -36,16 +39,31 @@ fn print_report<T: Serialize>(report: &T, json: bool, text: fn(&T) -> String) ->
     Ok(())
 }
 
+/// The cores this process may run on.
+fn available_cores() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
 fn resolve_threads(requested: Option<usize>) -> Result<usize> {
     match requested {
         Some(0) => Err(Error::Param {
             param: Param::Threads,
             problem: ParamProblem::Zero,
         }),
-        Some(n) => Ok(n),
-        None => Ok(std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)),
+        Some(n) => {
+            // more intra-op threads than cores only contend (1000 threads on 2 cores: 34 s
+            // instead of 1.3 s for one 256 px pair)
+            let cores = available_cores();
+            if n > cores {
+                eprintln!("warning: --threads {n} capped at the {cores} available core(s)");
+                Ok(cores)
+            } else {
+                Ok(n)
+            }
+        }
+        None => Ok(available_cores()),
     }
 }
 

@@ -136,6 +136,8 @@ pub fn check_output_parent(path: &Path, output: OutputKind) -> Result<()> {
         OutputProblem::MissingFolder(parent.to_path_buf())
     } else if path.is_dir() {
         OutputProblem::IsFolder
+    } else if let Some(kind) = cbem_core::fsutil::not_regular(path) {
+        OutputProblem::NotRegular(kind)
     } else {
         return Ok(());
     };

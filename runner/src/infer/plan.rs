@@ -45,14 +45,18 @@ impl Plan {
         dmin: f32,
         dmax: f32,
     ) -> Plan {
-        let tile = if tile == 0 { width.max(height) } else { tile };
+        let side = width.max(height);
+        let tile = if tile == 0 { side } else { tile };
+        // A margin or reach beyond the scene reads the whole scene, exactly as the scene's side
+        // does; clamping keeps every window computation far from overflow.
+        let reach = |v: f32| (v.max(0.0).ceil() as usize).min(width);
         Plan {
             width,
             height,
             tile: tile.max(1),
-            margin,
-            reach_left: dmax.max(0.0).ceil() as usize,
-            reach_right: (-dmin).max(0.0).ceil() as usize,
+            margin: margin.min(side),
+            reach_left: reach(dmax),
+            reach_right: reach(-dmin),
         }
     }
 
@@ -66,6 +70,21 @@ impl Plan {
         spans(self.width, self.tile)
     }
 
+    /// The largest window a tile is run on (columns, rows): the tile, the margin on both sides
+    /// and the search reach, clipped to the scene.
+    pub fn max_window(&self) -> (usize, usize) {
+        let m2 = self.margin.saturating_mul(2);
+        let w = self
+            .tile
+            .saturating_add(m2)
+            .saturating_add(self.reach_left)
+            .saturating_add(self.reach_right);
+        (
+            w.min(self.width),
+            self.tile.saturating_add(m2).min(self.height),
+        )
+    }
+
     /// Number of tiles.
     pub fn tiles(&self) -> usize {
         self.rows().len() * self.cols().len()
@@ -75,15 +94,16 @@ impl Plan {
     pub fn context_rows(&self, y0: usize, y1: usize) -> (usize, usize) {
         (
             y0.saturating_sub(self.margin),
-            (y1 + self.margin).min(self.height),
+            y1.saturating_add(self.margin).min(self.height),
         )
     }
 
     /// Columns fed to the model for the interior columns [x0, x1).
     pub fn window_cols(&self, x0: usize, x1: usize) -> (usize, usize) {
         (
-            x0.saturating_sub(self.margin + self.reach_left),
-            (x1 + self.margin + self.reach_right).min(self.width),
+            x0.saturating_sub(self.margin.saturating_add(self.reach_left)),
+            x1.saturating_add(self.margin.saturating_add(self.reach_right))
+                .min(self.width),
         )
     }
 }

@@ -75,6 +75,10 @@ pub struct InferReport {
     pub s_per_mpx: f64,
     /// Peak resident memory of the process (VmHWM) in MiB; None where /proc is unavailable.
     pub peak_rss_mib: Option<f64>,
+    /// What looked wrong with the input but did not stop the run (the CLI prints each on
+    /// stderr): the same file as both views, a constant view.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
 }
 
 impl InferReport {

@@ -12,7 +12,7 @@ use super::pipeline::{run_bands, Bands, Outputs, Sinks, Tally};
 use super::plan::{run_tile, Interior, Plan};
 use super::report::{InferReport, InferTimings};
 use super::thumb::Thumb;
-use crate::error::Result;
+use crate::error::{Param, ParamProblem, RangeError, Result};
 use crate::ort::{self, Engine, ViewStats};
 use crate::post::{fusion, WeightedMedian};
 use cbem_core::contract::{sanitize, INVALID_DISP};
@@ -80,6 +80,37 @@ impl Views {
     /// Columns and rows.
     pub fn size(&self) -> (usize, usize) {
         (self.left.width, self.left.height)
+    }
+
+    /// What looks wrong with the pair (`files`: the paths it was read from): the same file as
+    /// both views, identical statistics (likely one image twice), a constant view. The run
+    /// goes on: such a pair has an answer, but not a meaningful one.
+    pub fn warnings(&self, files: Option<(&Path, &Path)>) -> Vec<String> {
+        let mut out = Vec::new();
+        let same_file = files.is_some_and(|(l, r)| {
+            match (std::fs::canonicalize(l), std::fs::canonicalize(r)) {
+                (Ok(a), Ok(b)) => a == b,
+                _ => l == r,
+            }
+        });
+        if same_file {
+            out.push("left and right are the same file: every disparity is 0 and the score means nothing".to_string());
+        } else if self.stats.0 == self.stats.1 {
+            out.push(format!(
+                "left and right have identical statistics (mean {}, std {}): are they the same image?",
+                self.stats.0.mean, self.stats.0.std
+            ));
+        }
+        for (name, st) in [("left", self.stats.0), ("right", self.stats.1)] {
+            // below what an 8-bit view can hold without being constant (1/255 over a pixel)
+            if st.std < 1e-6 {
+                out.push(format!(
+                    "the {name} view is constant (intensity {}): there is no texture to match",
+                    st.mean
+                ));
+            }
+        }
+        out
     }
 
     /// What a distributed run computes once and hands to every tile.
@@ -154,6 +185,14 @@ impl Setup {
         // Widen by the model's full native range: the graph builds its cost volume over all of
         // it, whatever part of it the user asked for.
         let plan = Plan::new(w, h, job.tile, job.margin, mr.min, mr.max);
+        check_memory(&plan, &scales)?;
+        // a requested range wholly beyond the scene's width cannot match any pixel
+        if job.range != (None, None) && (range.0 >= w as f32 || range.1 <= -(w as f32)) {
+            return Err(crate::error::Error::Range(RangeError::OutsideScene {
+                range,
+                width: w,
+            }));
+        }
         // A tile standardised by its own mean and std sees other intensities than the whole
         // scene would, which moved disparities by up to 3 px at 1024 px with 256 px tiles; the
         // scene's statistics (from the validation scan, over the same [0,1] intensities the
@@ -297,11 +336,9 @@ impl Matcher {
             infer_ms,
             write_ms: ms_since(t),
         };
-        Ok(report(
-            job,
-            &setup,
-            self.finished(views.size(), scene, timings),
-        ))
+        let mut done = self.finished(views.size(), scene, timings);
+        done.warnings = views.warnings(Some((&job.left, &job.right)));
+        Ok(report(job, &setup, done))
     }
 
     /// Matches two views held in memory with `settings`, returning the planes a file run would
@@ -331,7 +368,9 @@ impl Matcher {
             preview: None,
             settings: settings.clone(),
         };
-        let report = report(&job, &setup, self.finished(size, scene, timings));
+        let mut done = self.finished(size, scene, timings);
+        done.warnings = views.warnings(None);
+        let report = report(&job, &setup, done);
         let missing = || crate::error::Error::Mismatch("in-memory outputs missing".into());
         Ok(Matched {
             disp: disp.ok_or_else(missing)?,
@@ -427,6 +466,7 @@ impl Matcher {
 
     fn finished(&self, size: (usize, usize), scene: Scene, timings: InferTimings) -> Finished {
         Finished {
+            warnings: Vec::new(),
             lib: self.lib.clone(),
             threads: self.threads,
             size,
@@ -483,6 +523,34 @@ fn predict_tile(
     Ok((pred.disp, pred.score, !pred.fused.is_empty()))
 }
 
+/// Bytes one graph run needs per pixel of its input, at least: measured peak RSS over input
+/// pixels is about 1.8 KiB for the default model and 0.7 KiB for the tiny one (`--json`
+/// `peak_rss_mib` of one-tile runs); half a KiB keeps the estimate a lower bound for any
+/// shipped model, so that only hopeless settings are refused.
+const MIN_GRAPH_BYTES_PER_PIXEL: u64 = 512;
+
+/// Refuses a tiling whose largest window (at the largest scale) cannot fit in the memory this
+/// process can get, before anything is read: a whole-scene tile of a 30000 px scene would
+/// otherwise end in an allocation abort.
+fn check_memory(plan: &Plan, scales: &[usize]) -> Result<()> {
+    let (ww, wh) = plan.max_window();
+    let s = scales.iter().copied().max().unwrap_or(1) as u64;
+    let need = (ww as u64)
+        .saturating_mul(wh as u64)
+        .saturating_mul(s * s)
+        .saturating_mul(MIN_GRAPH_BYTES_PER_PIXEL);
+    match cbem_core::sys::available_memory_bytes() {
+        Some(avail) if need > avail => Err(crate::error::Error::Param {
+            param: Param::Tile,
+            problem: ParamProblem::Memory {
+                need_mib: need >> 20,
+                avail_mib: avail >> 20,
+            },
+        }),
+        _ => Ok(()),
+    }
+}
+
 /// A copy of `p` with its masked (NaN) pixels set to `value`, or None when it has none.
 fn fill_masked(p: &Plane, value: f32) -> Option<Plane> {
     p.data.iter().any(|v| v.is_nan()).then(|| {
@@ -533,6 +601,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
 
 /// What a finished run measured, for [`report`].
 struct Finished {
+    warnings: Vec<String>,
     lib: ort::Located,
     threads: usize,
     size: (usize, usize),
@@ -581,5 +650,6 @@ fn report(job: &Job, setup: &Setup, run: Finished) -> InferReport {
         },
         s_per_mpx: infer_ms / 1e3 / mpx,
         peak_rss_mib: peak_rss_mib(),
+        warnings: run.warnings,
     }
 }

@@ -76,6 +76,12 @@ fn main() -> ExitCode {
         Ok(cli) => cli,
         Err(e) => return cbem_core::cli::clap_exit(e, "cbem"),
     };
+    // an interrupted command removes its temporary outputs (docs/DESIGN.md §2.2)
+    if let Err(e) = cbem_core::fsutil::remove_temps_on_signals() {
+        eprintln!(
+            "warning: cannot watch for signals ({e}); an interrupted run may leave temporary files"
+        );
+    }
     match run(cli.cmd) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

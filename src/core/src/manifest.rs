@@ -62,6 +62,11 @@ pub struct Manifest {
     pub provenance: serde_json::Value,
 }
 
+/// The largest disparity magnitude a model folder may declare: far beyond any satellite or
+/// close-range pair (the paper's range is +-128 px), small enough that f32 pixel arithmetic stays
+/// exact to a fraction of a pixel.
+pub const MAX_DISPARITY: f32 = 65536.0;
+
 impl Manifest {
     /// Reads and checks `dir/model.json`: format, version, and that every listed file exists.
     pub fn load(dir: &Path) -> Result<Self> {
@@ -80,7 +85,23 @@ impl Manifest {
                 ),
             });
         }
+        m.check_range(&path)?;
         for f in m.files() {
+            // a listed file is a plain name inside the folder: "../x", "/etc/passwd" or "a/b"
+            // would read outside what the user pointed at
+            let plain = Path::new(&f.file)
+                .components()
+                .all(|c| matches!(c, std::path::Component::Normal(_)))
+                && !f.file.is_empty();
+            if !plain {
+                return Err(Error::Unsupported {
+                    path: path.clone(),
+                    msg: format!(
+                        "listed file {:?} is not a plain file name inside the model folder",
+                        f.file
+                    ),
+                });
+            }
             let p = dir.join(&f.file);
             if !p.is_file() {
                 return Err(Error::ManifestMissing {
@@ -90,6 +111,28 @@ impl Manifest {
             }
         }
         Ok(m)
+    }
+
+    /// The disparity range must be finite, non-empty and of a size a stereo matcher can mean
+    /// ([`MAX_DISPARITY`]); a reversed or absurd range would be used as given otherwise.
+    fn check_range(&self, path: &Path) -> Result<()> {
+        let r = self.disparity_range;
+        let ok = r.min.is_finite()
+            && r.max.is_finite()
+            && r.min < r.max
+            && r.min.abs() <= MAX_DISPARITY
+            && r.max.abs() <= MAX_DISPARITY;
+        if ok && self.min_size >= 1 {
+            return Ok(());
+        }
+        Err(Error::Unsupported {
+            path: path.to_path_buf(),
+            msg: format!(
+                "disparity_range [{}, {}) with min_size {}: the range must be finite, min below \
+                 max, within +-{MAX_DISPARITY} px, and min_size at least 1",
+                r.min, r.max, self.min_size
+            ),
+        })
     }
 
     /// All files the manifest lists.

@@ -63,15 +63,18 @@ pub fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
 
 /// Saves named tensors as safetensors atomically.
 pub fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<()> {
-    let tmp = fsutil::temp_path(path);
+    let tmp = fsutil::begin(path)?;
     if let Err(source) = candle_core::safetensors::save(tensors, &tmp) {
-        let _ = std::fs::remove_file(&tmp);
+        fsutil::abandon(&tmp);
         return Err(Error::Weights {
             path: path.to_path_buf(),
             source,
         });
     }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    fsutil::finish(&tmp, path).map_err(|e| {
+        fsutil::abandon(&tmp);
+        Error::io(path, e)
+    })
 }
 
 /// The variables of a VarMap as named tensors (for saving).

@@ -30,6 +30,50 @@ pub(crate) struct Facts<'a> {
     pub(crate) mask: Mask,
 }
 
+/// The chunk offsets and byte counts of the decoder's image (strips or tiles).
+pub(crate) fn chunk_table<R: std::io::Read + std::io::Seek>(
+    path: &Path,
+    dec: &mut Decoder<R>,
+) -> Result<(Vec<u64>, Vec<u64>)> {
+    let (offsets_tag, counts_tag) = match dec.get_chunk_type() {
+        ChunkType::Strip => (Tag::StripOffsets, Tag::StripByteCounts),
+        ChunkType::Tile => (Tag::TileOffsets, Tag::TileByteCounts),
+    };
+    let mut read = |tag| {
+        dec.find_tag_unsigned_vec::<u64>(tag)
+            .map_err(|e| tiff_err(path, e))
+            .map(Option::unwrap_or_default)
+    };
+    Ok((read(offsets_tag)?, read(counts_tag)?))
+}
+
+/// Every chunk must hold bytes, start after the 8-byte header and end inside the file: a count
+/// of 0 (a sparse or broken file) or an offset of 0 (which would decode the header as pixels)
+/// is refused with the chunk's number rather than read as zeros or garbage.
+pub(crate) fn check_chunk_table(
+    path: &Path,
+    offsets: &[u64],
+    counts: &[u64],
+    file_len: u64,
+) -> Result<()> {
+    for (i, (&o, &c)) in offsets.iter().zip(counts).enumerate() {
+        let problem = if c == 0 {
+            format!("chunk {i} has a byte count of 0 (a sparse or damaged TIFF)")
+        } else if o < 8 {
+            format!("chunk {i} starts at byte {o}, inside the TIFF header")
+        } else if o.saturating_add(c) > file_len {
+            format!(
+                "truncated file: chunk {i} ends at byte {} but the file has {file_len}",
+                o.saturating_add(c)
+            )
+        } else {
+            continue;
+        };
+        return Err(Error::decode(path, problem));
+    }
+    Ok(())
+}
+
 /// The decoder of a TIFF view and the chunk parts the last window used.
 pub(crate) struct TiffChunks {
     pub(crate) dec: Decoder<BufReader<File>>,
@@ -64,18 +108,7 @@ impl TiffChunks {
         planar: bool,
         file_len: u64,
     ) -> Result<TiffChunks> {
-        let (offsets_tag, counts_tag) = match dec.get_chunk_type() {
-            ChunkType::Strip => (Tag::StripOffsets, Tag::StripByteCounts),
-            ChunkType::Tile => (Tag::TileOffsets, Tag::TileByteCounts),
-        };
-        let offsets = dec
-            .find_tag_unsigned_vec::<u64>(offsets_tag)
-            .map_err(|e| tiff_err(path, e))?
-            .unwrap_or_default();
-        let counts = dec
-            .find_tag_unsigned_vec::<u64>(counts_tag)
-            .map_err(|e| tiff_err(path, e))?
-            .unwrap_or_default();
+        let (offsets, counts) = chunk_table(path, &mut dec)?;
         let (cw, ch) = dec.chunk_dimensions();
         let (chunk_w, chunk_h) = (cw as usize, ch as usize);
         if chunk_w == 0 || chunk_h == 0 {
@@ -94,17 +127,7 @@ impl TiffChunks {
                 ),
             ));
         }
-        for (i, (o, c)) in offsets.iter().zip(&counts).enumerate() {
-            if o.saturating_add(*c) > file_len {
-                return Err(Error::decode(
-                    path,
-                    format!(
-                        "truncated file: chunk {i} ends at byte {} but the file has {file_len}",
-                        o.saturating_add(*c)
-                    ),
-                ));
-            }
-        }
+        check_chunk_table(path, &offsets, &counts, file_len)?;
         Ok(TiffChunks {
             dec,
             chunk_w,

@@ -64,6 +64,46 @@ pub(crate) fn bit_depth(path: &Path, bits: u8, format: u16, bands: usize) -> Res
     }
 }
 
+/// Refuses the sample layout the `tiff` decoder (0.11) gets wrong without an error: four
+/// samples per pixel whose 4th is not alpha (ExtraSamples 0 "unspecified", as
+/// `gdal_translate -b 1 -b 2 -b 3 -b 1 -co PHOTOMETRIC=RGB` writes). The decoder reports such a
+/// file as 3-band RGB and drops the 4th sample while expanding each chunk; with horizontal
+/// differencing (Predictor 2) it then undoes the predictor with a 4-sample stride on 3-sample
+/// rows, and on some strip layouts the samples come out misaligned even without it: plausible
+/// garbage either way (EPE 16 px instead of 1.1 on a real pair). A 4th sample marked as alpha
+/// (ExtraSamples 1 or 2) decodes correctly and is honoured as a mask.
+pub(crate) fn check_sample_layout<R: std::io::Read + std::io::Seek>(
+    path: &Path,
+    dec: &mut tiff::decoder::Decoder<R>,
+    bands: usize,
+) -> Result<()> {
+    let err = |e| Error::tiff_decode(path, e, "a TIFF tag exceeds the decoding limit");
+    let spp = dec
+        .find_tag_unsigned::<u16>(tiff::tags::Tag::SamplesPerPixel)
+        .map_err(err)?
+        .unwrap_or(1);
+    if usize::from(spp) <= bands {
+        return Ok(());
+    }
+    let predictor = dec
+        .find_tag_unsigned::<u16>(tiff::tags::Tag::Predictor)
+        .map_err(err)?
+        .unwrap_or(1);
+    let with = if predictor == 2 {
+        " with horizontal differencing (Predictor 2)"
+    } else {
+        ""
+    };
+    Err(Error::unsupported(
+        path,
+        format!(
+            "{spp} samples per pixel, the last not marked as alpha (ExtraSamples 0){with}, which \
+             the TIFF decoder misreads; rewrite it with 3 bands (gdal_translate -b 1 -b 2 -b 3) \
+             or mark the 4th band as alpha"
+        ),
+    ))
+}
+
 /// Float samples come only as single-band disparity or intensity.
 pub(crate) fn float_bands(path: &Path, bands: usize) -> Error {
     Error::unsupported(path, format!("float32 with {bands} bands; expected 1"))

@@ -3,7 +3,8 @@
 //! Decoding from a byte slice (one `fs::read` by the caller) makes a short or corrupt file an
 //! `Error::Decode`, never a panic or a partial image.
 
-use super::color::{bands_and_bits, float_bands, result_kind};
+use super::chunks::{check_chunk_table, chunk_table};
+use super::color::{bands_and_bits, check_sample_layout, float_bands, result_kind};
 use super::geo::{read_geo, GeoTags};
 use crate::error::{Error, Result};
 use crate::plane::Plane;
@@ -39,6 +40,9 @@ pub(crate) fn decode_image(path: &Path, bytes: &[u8]) -> Result<Raster> {
     let (w, h) = (w as usize, h as usize);
     let ct = dec.colortype().map_err(|e| tiff_err(path, e))?;
     let (bands, bits) = bands_and_bits(path, ct)?;
+    check_sample_layout(path, &mut dec, bands)?;
+    let (offsets, counts) = chunk_table(path, &mut dec)?;
+    check_chunk_table(path, &offsets, &counts, bytes.len() as u64)?;
     if !matches!(bits, 8 | 16 | 32) {
         return Err(Error::unsupported(
             path,

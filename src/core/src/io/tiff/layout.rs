@@ -73,8 +73,14 @@ impl TiffFile {
                 reason: format!("bad output size {width}x{height}"),
             });
         }
-        let tmp = crate::fsutil::temp_path(path);
-        let file = File::create(&tmp).map_err(|e| Error::io(path, e))?;
+        let tmp = crate::fsutil::begin(path)?;
+        let file = match File::create(&tmp) {
+            Ok(f) => f,
+            Err(e) => {
+                crate::fsutil::abandon(&tmp);
+                return Err(Error::io(path, e));
+            }
+        };
         let big = raw_bytes > (3u64 << 30);
         let mut f = TiffFile {
             path: path.to_path_buf(),
@@ -152,7 +158,7 @@ impl TiffFile {
         };
         patch(&mut out).map_err(|e| Error::io(&self.path, e))?;
         drop(out);
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
+        crate::fsutil::finish(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
         self.tmp = PathBuf::new();
         Ok(())
     }
@@ -162,7 +168,7 @@ impl Drop for TiffFile {
     fn drop(&mut self) {
         if !self.tmp.as_os_str().is_empty() {
             self.out.take();
-            let _ = std::fs::remove_file(&self.tmp);
+            crate::fsutil::abandon(&self.tmp);
         }
     }
 }

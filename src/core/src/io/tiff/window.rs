@@ -9,7 +9,7 @@
 
 pub use super::chunks::STRIP_LOOKAHEAD;
 use super::chunks::{tiff_err, Facts, TiffChunks};
-use super::color::{bands_and_bits, bit_depth};
+use super::color::{bands_and_bits, bit_depth, check_sample_layout};
 use super::geo::{read_geo, GeoTags};
 use crate::error::{Error, Result};
 use crate::mask::Mask;
@@ -128,6 +128,7 @@ impl Source {
         let (width, height) = (w as usize, h as usize);
         let ct = dec.colortype().map_err(|e| tiff_err(path, e))?;
         let (bands, bits) = bands_and_bits(path, ct)?;
+        check_sample_layout(path, &mut dec, bands)?;
         let format = dec
             .find_tag_unsigned_vec::<u16>(Tag::SampleFormat)
             .map_err(|e| tiff_err(path, e))?
