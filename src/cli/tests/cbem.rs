@@ -211,3 +211,108 @@ fn routine_steps_out_of_order_are_refused_before_any_folder_exists() {
     assert_fails(&o, "order core,cbem,finetune");
     assert!(!run.exists(), "a refused routine left {}", run.display());
 }
+
+/// A tiny run stopped after its first checkpoint, for the corruption tests below.
+fn stopped_run(tmp: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let data = tmp.join("data");
+    synth(&data);
+    let run = tmp.join("run");
+    let o = train_tiny(
+        &data,
+        &run,
+        "4",
+        &["--epoch-steps", "2", "--stop-after", "2"],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    (data, run)
+}
+
+#[test]
+fn corrupt_latest_json_or_truncated_checkpoint_is_one_line_naming_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, run) = stopped_run(tmp.path());
+    let latest = run.join("latest.json");
+    let good = std::fs::read(&latest).unwrap();
+    std::fs::write(&latest, b"{\"step\": 2, \"weights\": ").unwrap();
+    let resume = ["--epoch-steps", "2", "--resume"];
+    assert_fails(&train_tiny(&data, &run, "4", &resume), "latest.json");
+    std::fs::write(&latest, &good).unwrap();
+    // a checkpoint cut short (a disk that filled up, a copy interrupted)
+    let v: serde_json::Value = serde_json::from_slice(&good).unwrap();
+    let w = run.join(v["weights"].as_str().unwrap());
+    let bytes = std::fs::read(&w).unwrap();
+    std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
+    assert_fails(&train_tiny(&data, &run, "4", &resume), "weights-0000002");
+    // restored, the run resumes and finishes
+    std::fs::write(&w, &bytes).unwrap();
+    let o = train_tiny(&data, &run, "4", &resume);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn kill_9_at_any_moment_then_resume_ends_where_an_uninterrupted_run_ends() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data);
+    // a checkpoint every step, so that the kills land in and around checkpoint writes
+    let args = ["--epoch-steps", "1", "--seed", "5"];
+    let whole = tmp.path().join("whole");
+    let o = train_tiny(&data, &whole, "12", &args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let run = tmp.path().join("killed");
+    let mut kills = 0;
+    for delay_ms in [150u64, 400, 650, 900, 1300, 1700] {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_cbem"));
+        cmd.args([
+            "train",
+            "--data",
+            s(&data),
+            "--preset",
+            "tiny",
+            "--steps",
+            "12",
+        ])
+        .args(["--crop", "32", "--batch", "1", "--quiet", "--out", s(&run)])
+        .args(args);
+        if run.join("latest.json").is_file() {
+            cmd.arg("--resume");
+        }
+        let mut child = cmd
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        if child.try_wait().unwrap().is_none() {
+            child.kill().unwrap(); // SIGKILL: no handler runs
+            kills += 1;
+        }
+        child.wait().unwrap();
+        if run.join("model.safetensors").is_file() {
+            break; // finished despite the kills
+        }
+    }
+    assert!(kills > 0, "every run finished before its kill");
+    let mut resume = vec!["--resume"];
+    resume.extend(args);
+    if run.join("latest.json").is_file() {
+        let o = train_tiny(&data, &run, "12", &resume);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    } else {
+        // killed before the first checkpoint: a fresh start is the only resume there is
+        let _ = std::fs::remove_dir_all(&run);
+        let o = train_tiny(&data, &run, "12", &args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let weights = |dir: &Path| std::fs::read(dir.join("model.safetensors")).unwrap();
+    assert!(
+        weights(&run) == weights(&whole),
+        "resumed weights differ from the uninterrupted run's"
+    );
+    let leftovers: Vec<_> = std::fs::read_dir(run.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}

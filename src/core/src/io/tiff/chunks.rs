@@ -15,6 +15,10 @@ use tiff::tags::Tag;
 /// left-to-right (or right-to-left) sweep find their columns without decoding the strip again.
 pub const STRIP_LOOKAHEAD: usize = 1024;
 
+/// The largest decoded chunk (as f32 samples) the streaming reader accepts: the `tiff`
+/// decoder's default buffer limit (256 MiB), which real strips and tiles are far below.
+const MAX_CHUNK_BYTES: u64 = 256 << 20;
+
 pub(crate) fn tiff_err(path: &Path, e: tiff::TiffError) -> Error {
     Error::tiff_decode(path, e, "a TIFF chunk exceeds the decoding limit")
 }
@@ -113,6 +117,23 @@ impl TiffChunks {
         let (chunk_w, chunk_h) = (cw as usize, ch as usize);
         if chunk_w == 0 || chunk_h == 0 {
             return Err(Error::decode(path, "zero chunk size"));
+        }
+        // The decoded chunk and its intensity buffer are allocated before decoding: a chunk
+        // larger than the decoder's own buffer limit would end in an allocation abort instead of
+        // the decoder's error (a mutated RowsPerStrip or width does that).
+        let rows = chunk_h.min(height.max(1));
+        let chunk_bytes = (chunk_w as u64)
+            .saturating_mul(rows as u64)
+            .saturating_mul(bands.max(1) as u64)
+            .saturating_mul(4);
+        if chunk_bytes > MAX_CHUNK_BYTES {
+            return Err(Error::decode(
+                path,
+                format!(
+                    "a chunk of {chunk_w} x {rows} pixels exceeds the decoding limit of {} MiB",
+                    MAX_CHUNK_BYTES >> 20
+                ),
+            ));
         }
         let across = width.div_ceil(chunk_w);
         let chunks_per_plane = across * height.div_ceil(chunk_h);

@@ -19,6 +19,9 @@ use tiff::TiffError;
 /// for whole scenes, small enough that a corrupt header cannot make us allocate without bound.
 const MAX_DECODE_BYTES: usize = 4 << 30;
 
+/// Decoded bytes per file byte no TIFF compression exceeds (deflate's limit is about 1032).
+const MAX_PACKING: u64 = 2048;
+
 fn tiff_err(path: &Path, e: TiffError) -> Error {
     Error::tiff_decode(path, e, "image larger than the decoding limit")
 }
@@ -57,6 +60,21 @@ pub(crate) fn decode_image(path: &Path, bytes: &[u8]) -> Result<Raster> {
         .checked_mul(h)
         .and_then(|n| n.checked_mul(bands))
         .ok_or_else(|| Error::decode(path, "image dimensions overflow"))?;
+    // No compression the decoder reads packs more than ~1032:1 (deflate; LZW and PackBits
+    // less): a header claiming more pixels than that is damaged, and decoding it would first
+    // allocate the claimed size.
+    let most = (bytes.len() as u64)
+        .saturating_mul(MAX_PACKING)
+        .saturating_add(1 << 20);
+    if (n as u64).saturating_mul(u64::from(bits / 8).max(1)) > most {
+        return Err(Error::decode(
+            path,
+            format!(
+                "{w} x {h} x {bands} samples cannot come from a file of {} bytes",
+                bytes.len()
+            ),
+        ));
+    }
     let mut buf = DecodingResult::U8(Vec::new());
     dec.read_image_to_buffer(&mut buf)
         .map_err(|e| tiff_err(path, e))?;
