@@ -45,6 +45,8 @@ pub struct EvalSummary {
     pub metrics: EvalReport,
     /// Mean of the per-image bad1 fractions (the report itself carries the EPE and D1 means).
     pub mean_per_image_bad1: f64,
+    /// Pooled over each image's highest 5 % of valid ground-truth disparities.
+    pub highest: cbem_core::metrics::DispStats,
     /// Session creation time in milliseconds.
     pub load_ms: f64,
     /// The post-filter applied to every disparity (None: none).
@@ -64,7 +66,7 @@ impl EvalSummary {
     /// The human-readable report.
     pub fn text(&self) -> String {
         format!(
-            "{} pair(s) from {} ({}), range [{}, {}), model {}, {}, {}\n{}mean/image bad1 {:.2} %\ntime: load {:.1} ms, {:.1} ms per pair, {:.2} Mpx/s, {} thread(s)\n",
+            "{} pair(s) from {} ({}), range [{}, {}), model {}, {}, {}\n{}mean/image bad1 {:.2} %\nhighest 5 % of each image: EPE {:.3}, D1 {:.2} %, bad1 {:.2} %\ntime: load {:.1} ms, {:.1} ms per pair, {:.2} Mpx/s, {} thread(s)\n",
             self.pairs,
             self.data.display(),
             self.format,
@@ -75,6 +77,9 @@ impl EvalSummary {
             fusion::describe(&self.scales, self.fused_pairs, self.pairs, "pairs"),
             self.metrics.table(),
             100.0 * self.mean_per_image_bad1,
+            self.highest.epe(),
+            100.0 * self.highest.d1(),
+            100.0 * self.highest.bad1(),
             self.load_ms,
             self.ms_per_pair,
             self.mpx_per_s,

@@ -40,6 +40,10 @@ pub struct EvalJob {
     pub progress: bool,
 }
 
+/// The share of each image's pixels, highest ground truth first, that the `highest` metrics
+/// cover (the hardening of small tall objects is measured there).
+pub const HIGHEST_FRACTION: f64 = 0.05;
+
 /// Everything gathered over the pairs.
 #[derive(Default)]
 struct Gathered {
@@ -50,6 +54,8 @@ struct Gathered {
     infer_ms: f64,
     pixels: usize,
     fused_pairs: usize,
+    /// Pooled over each image's highest 5 % of valid ground-truth pixels.
+    highest: DispStats,
 }
 
 /// The per-run constants of the pair loop.
@@ -126,6 +132,7 @@ pub fn eval(job: &EvalJob, ort_lib: Option<&Path>, threads: usize) -> Result<Eva
         threads,
         mean_per_image_bad1: mean_finite(g.metrics.per_image.iter().map(|(_, s)| s.bad1())),
         metrics: g.metrics,
+        highest: g.highest,
         load_ms,
         post_filter: post.active(),
         scales: scales.clone(),
@@ -172,6 +179,8 @@ fn evaluate_pair(ctx: &Ctx, engine: &mut Engine, pair: &PairPaths, g: &mut Gathe
     let mut stats = DispStats::default();
     stats.accumulate(&disp.data, &gt.data, dmin, dmax);
     g.metrics.push(sample.name.clone(), stats);
+    g.highest
+        .accumulate_highest(&disp.data, &gt.data, dmin, dmax, HIGHEST_FRACTION);
     if ctx.job.report.is_some() {
         g.per_image_score.push(ScoreQuality {
             name: sample.name.clone(),

@@ -25,6 +25,8 @@ struct Cli {
 enum Cmd {
     /// Generate VHR-like rectified pairs with exact ground truth, in US3D layout.
     Synth(cmd::synth::SynthArgs),
+    /// Render labelled pairs with real textures from the left views of a dataset.
+    Render(cmd::render::RenderArgs),
     /// Train the core model without ground truth (or, with --stages, the paper's routine).
     Train(cmd::train::TrainArgs),
     /// Fine-tune a cascaded core under a frozen CBEM (step 3 of the paper's routine).
@@ -47,6 +49,7 @@ enum Cmd {
 fn run(cmd: Cmd) -> anyhow::Result<()> {
     match cmd {
         Cmd::Synth(a) => cmd::synth::run(a),
+        Cmd::Render(a) => cmd::render::run(a),
         Cmd::Train(a) => cmd::train::run(a),
         Cmd::Finetune(a) => cmd::finetune::run(a),
         Cmd::Export(a) => cmd::export::run(a),

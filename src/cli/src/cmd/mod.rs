@@ -5,6 +5,7 @@ pub mod bench;
 pub mod cbem;
 pub mod export;
 pub mod finetune;
+pub mod render;
 pub mod schedule;
 pub mod synth;
 pub mod train;

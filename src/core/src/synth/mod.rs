@@ -15,6 +15,7 @@ pub mod config;
 mod ground;
 mod noise;
 pub mod render;
+pub mod retexture;
 mod scene;
 mod sun;
 mod trees;
@@ -25,4 +26,5 @@ mod tests;
 
 pub use config::{domain, RoofMix, SynthConfig, DOMAINS};
 pub use render::{generate_pair, SynthPair};
+pub use retexture::{retexture, RetextureConfig, Retextured};
 pub use writer::write_us3d;
