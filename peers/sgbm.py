@@ -51,6 +51,12 @@ def grey8(path):
     v = (a[..., :3].mean(axis=-1) if a.ndim == 3 else a) / scale
     if not np.isfinite(v).all():
         sys.exit(f"{path}: {np.count_nonzero(~np.isfinite(v))} non-finite pixels")
+    if scale == 1.0 and v.max() < 0.25:
+        # a float view of dim content (an 11-bit band in 16 bits, as `cbem render` writes the
+        # GaoFen-7 pairs) would quantise to a few grey levels: stretch its 0.5-99.5 percentiles
+        # to the 8-bit range, as an SGBM user would
+        lo, hi = np.percentile(v, [0.5, 99.5])
+        v = (v - lo) / max(hi - lo, 1e-9)
     return np.clip(np.rint(v * 255.0), 0, 255).astype(np.uint8)
 
 
@@ -146,7 +152,8 @@ def main():
     if not lefts:
         sys.exit(f"no *_LEFT_RGB.tif in {args.data}")
     methods = ("sgbm", "sgbm_wls")
-    acc = {m: {"filled": Acc(), "matched": Acc(), "negated": Acc()} for m in methods}
+    acc = {m: {"filled": Acc(), "matched": Acc(), "negated": Acc(), "highest": Acc()}
+           for m in methods}
     valid_total = {m: 0 for m in methods}
     matched_total = {m: 0 for m in methods}
     secs = {m: 0.0 for m in methods}
@@ -189,6 +196,10 @@ def main():
             acc[m]["filled"].add(np.abs(f[gv] - gt[gv]))
             acc[m]["matched"].add(np.abs(d[hit] - gt[hit]))
             acc[m]["negated"].add(np.abs(-f[gv] - gt[gv]))  # sign sanity check
+            # the image's highest 5 % of valid ground truth, as cbem-run eval's "highest 5 %"
+            if gv.any():
+                top = gv & (gt >= np.sort(gt[gv])[int(gv.sum() * 0.95)])
+                acc[m]["highest"].add(np.abs(f[top] - gt[top]))
             if args.save_dir:
                 od = os.path.join(args.save_dir, m)
                 os.makedirs(od, exist_ok=True)
@@ -204,6 +215,7 @@ def main():
             "density": matched_total[m] / max(valid_total[m], 1),
             "sec_per_pair": secs[m] / max(pairs, 1),
             "epe_negated": acc[m]["negated"].result()["epe"],
+            "highest5": acc[m]["highest"].result(),
         }
 
     print(f"{pairs} pairs, dmax {dmax} (search [-{dmax}, {dmax})), pad {'on' if args.pad else 'off'}, "
@@ -215,6 +227,8 @@ def main():
             k = r[kind]
             print(f"{m:<10} {kind:<8} {k['epe']:7.3f} {k['d1_pct']:7.2f} {k['bad1_pct']:7.2f} "
                   f"{r['density']:8.3f} {r['sec_per_pair']:7.3f}")
+    print("highest 5 % of each image (filled): "
+          + ", ".join(f"{m} EPE {res[m]['highest5']['epe']:.3f}" for m in methods))
     print("sign check (filled EPE vs EPE of the negated output): "
           + ", ".join(f"{m} {res[m]['filled']['epe']:.3f} vs {res[m]['epe_negated']:.3f}" for m in methods))
     if args.json:

@@ -87,17 +87,11 @@ fn is_file_error(e: &Error) -> bool {
     }
 }
 
-/// The runner's error as the Python exception the package documents, with the runner's one line.
-fn py_err(py: Python<'_>, e: Error) -> PyErr {
-    let name = if is_file_error(&e) {
-        "FileError"
-    } else {
-        "InputError"
-    };
-    let msg = e.one_line_with(&Keywords);
+/// An exception of the package's own classes (`cbem._errors`) with `msg`.
+fn raise(py: Python<'_>, class: &str, msg: String) -> PyErr {
     match py
         .import("cbem._errors")
-        .and_then(|m| m.getattr(name))
+        .and_then(|m| m.getattr(class))
         .and_then(|c| c.cast_into::<PyType>().map_err(PyErr::from))
     {
         Ok(cls) => PyErr::from_type(cls, msg),
@@ -105,16 +99,19 @@ fn py_err(py: Python<'_>, e: Error) -> PyErr {
     }
 }
 
+/// The runner's error as the Python exception the package documents, with the runner's one line.
+fn py_err(py: Python<'_>, e: Error) -> PyErr {
+    let class = if is_file_error(&e) {
+        "FileError"
+    } else {
+        "InputError"
+    };
+    raise(py, class, e.one_line_with(&Keywords))
+}
+
 /// An argument error raised before the runner is called.
 fn input_err(py: Python<'_>, msg: String) -> PyErr {
-    match py
-        .import("cbem._errors")
-        .and_then(|m| m.getattr("InputError"))
-        .and_then(|c| c.cast_into::<PyType>().map_err(PyErr::from))
-    {
-        Ok(cls) => PyErr::from_type(cls, msg),
-        Err(import) => import,
-    }
+    raise(py, "InputError", msg)
 }
 
 /// A numpy array as the raw raster a file of that sample type decodes to: H x W or H x W x C

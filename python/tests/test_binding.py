@@ -155,3 +155,15 @@ def test_gil_is_released_while_matching(pair):
     overlap = min(a1, b1) - max(a0, b0)
     assert overlap > 0.5 * min(a1 - a0, b1 - b0), spans
     assert ticks > 10
+
+
+def test_degenerate_pairs_and_too_many_threads_warn(model, pair):
+    l, r = read(pair[0]), read(pair[1])
+    with pytest.warns(UserWarning, match="left view is constant"):
+        d, _ = model.match(np.full_like(l, 90), r, scales=1)
+    assert d.shape == (256, 256)
+    with pytest.warns(UserWarning, match="identical statistics"):
+        model.match(l, l.copy(), scales=1)
+    with pytest.warns(UserWarning, match="capped"):
+        m = cbem.Model(threads=10_000)
+    assert m.threads == len(__import__("os").sched_getaffinity(0))

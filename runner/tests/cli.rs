@@ -8,37 +8,13 @@ use cbem_core::io::{read_disparity, read_raster};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+mod common;
+use common::{assert_one_line_error, cbem_run, fixture, ort_lib, s};
+
 /// The fixture's constant disparity (see make_fixture.py).
 const FIXTURE_DISP: f32 = 2.5;
 const W: u32 = 16;
 const H: u32 = 12;
-
-/// The onnxruntime library, found exactly as the runner finds it. Absent means the checkout was not
-/// set up: fail loudly rather than skip, so a CI without the library cannot pass by accident.
-fn ort_lib() -> PathBuf {
-    match cbem_runner::ort::locate(None) {
-        Ok(l) => l.path,
-        Err(e) => panic!("these tests need onnxruntime: {e} (run scripts/setup-ort.sh first)"),
-    }
-}
-
-fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures")
-        .join(name)
-}
-
-fn cbem_run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_cbem-run"))
-        .args(args)
-        .env_remove("ORT_DYLIB_PATH")
-        .output()
-        .expect("cannot start cbem-run")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 temp path")
-}
 
 /// A textured left view and the right view shifted by 2 px, as 8-bit grey PNGs.
 fn write_pair(dir: &Path, w: u32, h: u32) -> (PathBuf, PathBuf) {
@@ -72,31 +48,6 @@ fn infer(left: &Path, right: &Path, out: &Path, extra: &[&str]) -> Output {
     }
     args.extend_from_slice(extra);
     cbem_run(&args)
-}
-
-/// The failure contract: exit code 1, exactly one `error:` line containing `phrase`, no panic.
-fn assert_one_line_error(out: &Output, phrase: &str) {
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(
-        out.status.code(),
-        Some(1),
-        "exit status {:?}, stderr: {stderr}",
-        out.status
-    );
-    assert!(!stderr.contains("panicked"), "panic: {stderr}");
-    let lines: Vec<&str> = stderr.lines().collect();
-    assert_eq!(
-        lines.len(),
-        1,
-        "want exactly one stderr line, got: {stderr}"
-    );
-    assert!(lines[0].starts_with("error: "), "{stderr}");
-    // Shown with --nocapture, to review the wording of every message at once.
-    println!("{}", lines[0]);
-    assert!(
-        lines[0].to_lowercase().contains(&phrase.to_lowercase()),
-        "stderr {stderr:?} lacks {phrase:?}"
-    );
 }
 
 /// No output under its final name and no temporary sibling left in `dir`.

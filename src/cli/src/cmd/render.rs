@@ -43,7 +43,13 @@ pub struct RenderArgs {
 /// The k-th crop of a view: a deterministic spread over the view (centre first).
 fn crop_of(p: &Plane, side: usize, k: usize) -> Plane {
     let (cw, ch) = (side.min(p.width), side.min(p.height));
-    let spots = [(0.5, 0.5), (0.2, 0.25), (0.8, 0.75), (0.25, 0.8), (0.75, 0.2)];
+    let spots = [
+        (0.5, 0.5),
+        (0.2, 0.25),
+        (0.8, 0.75),
+        (0.25, 0.8),
+        (0.75, 0.2),
+    ];
     let (fx, fy) = spots[k % spots.len()];
     let x0 = ((p.width - cw) as f32 * fx) as usize;
     let y0 = ((p.height - ch) as f32 * fy) as usize;
@@ -58,7 +64,12 @@ fn preview(path: &Path, l: &Plane, r: &Plane, d: &Plane) -> Result<()> {
             .flat_map(|v| [((v / top).clamp(0.0, 1.0) * 255.0) as u8; 3])
             .collect()
     };
-    let valid: Vec<f32> = d.data.iter().copied().filter(|&v| v != INVALID_DISP).collect();
+    let valid: Vec<f32> = d
+        .data
+        .iter()
+        .copied()
+        .filter(|&v| v != INVALID_DISP)
+        .collect();
     let lo = valid.iter().copied().fold(f32::INFINITY, f32::min);
     let hi = valid.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let parts = [grey(l), grey(r), colorize(d, lo, hi.max(lo + 1.0))];
@@ -84,13 +95,17 @@ pub fn run(a: RenderArgs) -> Result<()> {
             bail!("no pair of {} has {only:?} in its name", a.data.display());
         }
     }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
     let cfg = RetextureConfig::default();
     let mut info = Vec::new();
     for (i, pair) in pairs.iter().enumerate() {
         let view = read_raster(&pair.left)?.intensity(&pair.left)?;
         for k in 0..a.per_view {
-            let seed = a.seed.wrapping_mul(1_000_003).wrapping_add((i * 97 + k) as u64);
+            let seed = a
+                .seed
+                .wrapping_mul(1_000_003)
+                .wrapping_add((i * 97 + k) as u64);
             let p = retexture(&crop_of(&view, a.crop, k), &cfg, seed);
             let name = format!("REN_{}_{k}", pair.name.replace('_', "-"));
             let path = |s: &str| a.out.join(format!("{name}_{s}.tif"));
@@ -114,6 +129,11 @@ pub fn run(a: RenderArgs) -> Result<()> {
         "data": a.data, "crop": a.crop, "seed": a.seed, "config": cfg, "pairs": info,
     });
     cbem_core::fsutil::write_atomic(&a.out.join("render.json"), doc.to_string().as_bytes())?;
-    println!("rendered {} pairs from {} views into {}", info.len(), pairs.len(), a.out.display());
+    println!(
+        "rendered {} pairs from {} views into {}",
+        info.len(),
+        pairs.len(),
+        a.out.display()
+    );
     Ok(())
 }

@@ -49,13 +49,25 @@ impl DispStats {
     /// [`DispStats::accumulate`] over the pixels whose valid ground truth is at or above its
     /// `1 - fraction` quantile in this image: the highest objects of a scene (tree crowns,
     /// towers) when disparity grows with height, the case a coarse-to-fine cascade flattens.
-    pub fn accumulate_highest(&mut self, pred: &[f32], gt: &[f32], dmin: f32, dmax: f32, fraction: f64) {
-        let mut valid: Vec<f32> = gt.iter().copied().filter(|&g| gt_valid(g, dmin, dmax)).collect();
+    pub fn accumulate_highest(
+        &mut self,
+        pred: &[f32],
+        gt: &[f32],
+        dmin: f32,
+        dmax: f32,
+        fraction: f64,
+    ) {
+        let mut valid: Vec<f32> = gt
+            .iter()
+            .copied()
+            .filter(|&g| gt_valid(g, dmin, dmax))
+            .collect();
         if valid.is_empty() {
             return;
         }
         valid.sort_by(f32::total_cmp);
-        let k = ((valid.len() as f64 * (1.0 - fraction.clamp(0.0, 1.0))) as usize).min(valid.len() - 1);
+        let k =
+            ((valid.len() as f64 * (1.0 - fraction.clamp(0.0, 1.0))) as usize).min(valid.len() - 1);
         let cut = valid[k];
         let (p, g): (Vec<f32>, Vec<f32>) = pred
             .iter()

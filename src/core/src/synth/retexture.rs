@@ -111,8 +111,14 @@ fn disparity_field(
         let (cx, cy) = (uniform(rng, (0.0, w as f32)), uniform(rng, (0.0, h as f32)));
         let top = uniform(rng, cfg.building_height);
         next += 1;
-        let (x0, x1) = ((cx - bw / 2.0).max(0.0) as usize, ((cx + bw / 2.0) as usize).min(w));
-        let (y0, y1) = ((cy - bh / 2.0).max(0.0) as usize, ((cy + bh / 2.0) as usize).min(h));
+        let (x0, x1) = (
+            (cx - bw / 2.0).max(0.0) as usize,
+            ((cx + bw / 2.0) as usize).min(w),
+        );
+        let (y0, y1) = (
+            (cy - bh / 2.0).max(0.0) as usize,
+            ((cy + bh / 2.0) as usize).min(h),
+        );
         for y in y0..y1 {
             for x in x0..x1 {
                 if top > height[y * w + x] {
@@ -128,8 +134,14 @@ fn disparity_field(
         let (cx, cy) = (uniform(rng, (0.0, w as f32)), uniform(rng, (0.0, h as f32)));
         let top = uniform(rng, cfg.tree_height);
         next += 1;
-        let (x0, x1) = ((cx - r).max(0.0) as usize, ((cx + r).ceil() as usize).min(w));
-        let (y0, y1) = ((cy - r).max(0.0) as usize, ((cy + r).ceil() as usize).min(h));
+        let (x0, x1) = (
+            (cx - r).max(0.0) as usize,
+            ((cx + r).ceil() as usize).min(w),
+        );
+        let (y0, y1) = (
+            (cy - r).max(0.0) as usize,
+            ((cy + r).ceil() as usize).min(h),
+        );
         for y in y0..y1 {
             for x in x0..x1 {
                 let q = ((x as f32 + 0.5 - cx).powi(2) + (y as f32 + 0.5 - cy).powi(2)) / (r * r);
@@ -170,7 +182,9 @@ pub fn retexture(left: &Plane, cfg: &RetextureConfig, seed: u64) -> Retextured {
             }
             let (xa, xb) = (xr as f32 + dr[i], xr as f32 + 1.0 + dr[j]);
             let (lo, hi) = (xa.min(xb), xa.max(xb));
-            for x in (lo.ceil().max(0.0) as usize)..=(hi.floor().min(w as f32 - 1.0).max(-1.0) as usize) {
+            for x in
+                (lo.ceil().max(0.0) as usize)..=(hi.floor().min(w as f32 - 1.0).max(-1.0) as usize)
+            {
                 if (x as f32) < lo || (x as f32) > hi || hi - lo < 1e-6 {
                     continue;
                 }
@@ -186,7 +200,10 @@ pub fn retexture(left: &Plane, cfg: &RetextureConfig, seed: u64) -> Retextured {
     }
     let vshift = uniform(&mut rng, (-cfg.vshift, cfg.vshift));
     let right = render_right(left, &dr, &hr, &zl, vshift, cfg, &mut rng);
-    let height = zl.iter().map(|&z| if z.is_finite() { z } else { 0.0 }).collect();
+    let height = zl
+        .iter()
+        .map(|&z| if z.is_finite() { z } else { 0.0 })
+        .collect();
     Retextured {
         left: left.clone(),
         right,
@@ -222,7 +239,9 @@ fn render_right(
     let (w, h) = (left.width, left.height);
     let n = (w * h) as f32;
     let mean = left.data.iter().sum::<f32>() / n;
-    let std = (left.data.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n).sqrt().max(1e-6);
+    let std = (left.data.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n)
+        .sqrt()
+        .max(1e-6);
     let top = left.data.iter().copied().fold(0f32, f32::max).max(1e-6);
     let shade = field(w, h, 300.0, 2, rng.random());
     let (gain, gamma) = (uniform(rng, cfg.gain), uniform(rng, cfg.gamma));
@@ -311,7 +330,10 @@ mod tests {
         // to a fraction of that
         photo.sort_by(f32::total_cmp);
         let p99 = photo[photo.len() * 99 / 100];
-        assert!(photo.len() > m / 2 && p99 < 0.03, "photometric error p99 {p99}");
+        assert!(
+            photo.len() > m / 2 && p99 < 0.03,
+            "photometric error p99 {p99}"
+        );
     }
 
     #[test]
