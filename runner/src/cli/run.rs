@@ -136,6 +136,7 @@ pub fn eval(
         scales: a.scales.clone(),
         post,
         progress,
+        lr_baseline: a.lr_baseline,
     };
     crate::eval::eval(&job, ort_lib, threads)
 }

@@ -5,6 +5,7 @@ use super::report::{mean_finite, mpx_per_s, EvalSummary, ScoreQuality};
 use crate::error::{Error, OutputKind, RangeError, Result};
 use crate::infer::job::check_output_parent;
 use crate::ort::{self, Engine};
+use crate::post::lr::lr_distance;
 use crate::post::{fusion, ScaleChoice, WeightedMedian};
 use crate::preview;
 use cbem_core::contract::sanitize;
@@ -38,6 +39,8 @@ pub struct EvalJob {
     pub post: WeightedMedian,
     /// Show a progress bar on stderr.
     pub progress: bool,
+    /// Also score the errors by the plain left-right check (one more model pass per pair).
+    pub lr_baseline: bool,
 }
 
 /// The share of each image's pixels, highest ground truth first, that the `highest` metrics
@@ -51,6 +54,9 @@ struct Gathered {
     per_image_score: Vec<ScoreQuality>,
     /// Every valid pixel's (score, prediction, truth), for the pooled score quality.
     pooled: (Vec<f32>, Vec<f32>, Vec<f32>),
+    /// The left-right distance of the same pixels, with `lr_baseline`.
+    pooled_lr: Vec<f32>,
+    per_image_lr: Vec<ScoreQuality>,
     infer_ms: f64,
     pixels: usize,
     fused_pairs: usize,
@@ -187,6 +193,26 @@ fn evaluate_pair(ctx: &Ctx, engine: &mut Engine, pair: &PairPaths, g: &mut Gathe
             auroc: auroc(&sigma.data, &disp.data, &gt.data, dmin, dmax),
             sparsification: sparsification(&sigma.data, &disp.data, &gt.data, dmin, dmax),
         });
+        if ctx.job.lr_baseline {
+            // the mirrored, swapped pair gives the right view's disparity in the left's sign
+            let mirrored = fusion::predict(
+                engine,
+                &sample.right.flip_x(),
+                &sample.left.flip_x(),
+                None,
+                ctx.scales,
+                ctx.post,
+                ctx.threads,
+                None,
+            )?;
+            let lr = lr_distance(&disp.data, &mirrored.disp.flip_x().data, disp.width);
+            g.per_image_lr.push(ScoreQuality {
+                name: sample.name.clone(),
+                auroc: auroc(&lr, &disp.data, &gt.data, dmin, dmax),
+                sparsification: sparsification(&lr, &disp.data, &gt.data, dmin, dmax),
+            });
+            g.pooled_lr.extend_from_slice(&lr);
+        }
         g.pooled.0.extend_from_slice(&sigma.data);
         g.pooled.1.extend_from_slice(&disp.data);
         g.pooled.2.extend_from_slice(&gt.data);
@@ -218,6 +244,17 @@ fn write_report(ctx: &Ctx, has_cbem: bool, path: &Path, g: &Gathered) -> Result<
     } else {
         "model sigma (predicted uncertainty); AUROC against |d - gt| > 1 px"
     };
+    let lr_check = (!g.pooled_lr.is_empty()).then(|| {
+        serde_json::json!({
+            "what": "left-right distance |d_l(x) - d_r(x - d_l(x))|, the same pixels",
+            "pooled": ScoreQuality {
+                name: "pooled".into(),
+                auroc: auroc(&g.pooled_lr, pred, gt, dmin, dmax),
+                sparsification: sparsification(&g.pooled_lr, pred, gt, dmin, dmax),
+            },
+            "per_image": g.per_image_lr,
+        })
+    });
     let doc = serde_json::json!({
         "model": ctx.job.model,
         "data": ctx.job.data,
@@ -229,6 +266,7 @@ fn write_report(ctx: &Ctx, has_cbem: bool, path: &Path, g: &Gathered) -> Result<
             "pooled": pooled_score,
             "per_image": g.per_image_score,
         },
+        "lr_check": lr_check,
     });
     let text = serde_json::to_string_pretty(&doc)?;
     cbem_core::fsutil::write_atomic(path, text.as_bytes())?;

@@ -28,6 +28,30 @@ pub fn lr_check(left: &[f32], right_same_sign: &[f32], width: usize) -> Vec<u8> 
     mask
 }
 
+/// The left-right distance |d - d_r(x - d)| of every left pixel, the classical error score:
+/// `UNMATCHED` where the disparity is invalid or its match leaves the image (no check possible,
+/// ranked as least trusted). `right_same_sign` as for [`lr_check`].
+pub fn lr_distance(left: &[f32], right_same_sign: &[f32], width: usize) -> Vec<f32> {
+    /// A distance larger than any disparity range.
+    const UNMATCHED: f32 = 1e6;
+    left.iter()
+        .enumerate()
+        .map(|(i, &d)| {
+            let (x, row) = (i % width, i - i % width);
+            let xr = (x as f32 - d).round();
+            if d == INVALID_DISP || !d.is_finite() || xr < 0.0 || xr >= width as f32 {
+                return UNMATCHED;
+            }
+            let dr = right_same_sign[row + xr as usize];
+            if dr == INVALID_DISP || !dr.is_finite() {
+                UNMATCHED
+            } else {
+                (d - dr).abs()
+            }
+        })
+        .collect()
+}
+
 /// Post-filters the left disparity `disp` of the pair (`left`, `right`) as `p` says, over
 /// `region` (None: everywhere). With `p.lr_support` it first runs `engine` on the mirrored,
 /// swapped pair (with the swapped `stats`) for the right view's disparity and lets only the
@@ -113,5 +137,9 @@ mod tests {
         let m = lr_check(&left, &right, w);
         // x = 0, 1 map outside the image; x = 4 is invalid.
         assert_eq!(m, vec![0, 0, 1, 1, 0, 0]);
+        // the distance behind the check: 0 where they agree, 3 at x = 5, "unmatched" elsewhere
+        let d = lr_distance(&left, &right, w);
+        assert_eq!((d[2], d[3], d[5]), (0.0, 0.0, 3.0));
+        assert!(d[0] > 1e5 && d[1] > 1e5 && d[4] > 1e5);
     }
 }
