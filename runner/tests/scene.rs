@@ -163,13 +163,16 @@ fn tiled_run_equals_whole_run_and_writes_every_output_with_geotags() {
         assert_eq!(m, if x < 3 { 0.0 } else { 1.0 }, "mask at x={x}");
     }
     let geo = read_raster(&l).unwrap().geo.expect("input has geotags");
-    for out in ["d.tif", "s.tif", "rd.tif", "m.tif"] {
+    for out in ["d.tif", "s.tif", "m.tif"] {
         assert_eq!(
             read_raster(&p(out)).unwrap().geo.as_ref(),
             Some(&geo),
             "{out}"
         );
     }
+    // the right disparity belongs to the right view, which has no georeferencing here
+    // (tests/hostile.rs case 8 checks a right view with its own)
+    assert_eq!(read_raster(&p("rd.tif")).unwrap().geo, None);
     let nodata = {
         let mut dec =
             tiff::decoder::Decoder::new(std::fs::File::open(p("d.tif")).unwrap()).unwrap();
