@@ -179,7 +179,7 @@ pub struct EvalArgs {
     pub post: PostArgs,
     /// Also rank the errors by the plain left-right check |d_l(x) - d_r(x - d_l(x))| (one more
     /// pass of the model per pair on the mirrored pair) and report its AUROC and
-    /// sparsification next to the score's, on the same pixels (needs --report).
-    #[arg(long)]
+    /// sparsification next to the score's, on the same pixels (in the --report file).
+    #[arg(long, requires = "report")]
     pub lr_baseline: bool,
 }

@@ -12,6 +12,7 @@ use cbem_core::contract::sanitize;
 use cbem_core::dataset::{list_pairs, load_sample, Format, PairPaths};
 use cbem_core::io::tiff::write_disparity_tiff;
 use cbem_core::metrics::{auroc, sparsification, DispStats, EvalReport};
+use cbem_core::plane::Plane;
 use cbem_core::sys::ms_since;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -165,16 +166,10 @@ fn evaluate_pair(ctx: &Ctx, engine: &mut Engine, pair: &PairPaths, g: &mut Gathe
         .into());
     }
     let t = Instant::now();
-    let pred = fusion::predict(
-        engine,
-        &sample.left,
-        &sample.right,
-        None,
-        ctx.scales,
-        ctx.post,
-        ctx.threads,
-        None,
-    )?;
+    let mut run = |l: &Plane, r: &Plane| {
+        fusion::predict(engine, l, r, None, ctx.scales, ctx.post, ctx.threads, None)
+    };
+    let pred = run(&sample.left, &sample.right)?;
     g.fused_pairs += usize::from(!pred.fused.is_empty());
     let (mut disp, sigma) = (pred.disp, pred.score);
     g.infer_ms += ms_since(t);
@@ -195,16 +190,7 @@ fn evaluate_pair(ctx: &Ctx, engine: &mut Engine, pair: &PairPaths, g: &mut Gathe
         });
         if ctx.job.lr_baseline {
             // the mirrored, swapped pair gives the right view's disparity in the left's sign
-            let mirrored = fusion::predict(
-                engine,
-                &sample.right.flip_x(),
-                &sample.left.flip_x(),
-                None,
-                ctx.scales,
-                ctx.post,
-                ctx.threads,
-                None,
-            )?;
+            let mirrored = run(&sample.right.flip_x(), &sample.left.flip_x())?;
             let lr = lr_distance(&disp.data, &mirrored.disp.flip_x().data, disp.width);
             g.per_image_lr.push(ScoreQuality {
                 name: sample.name.clone(),
