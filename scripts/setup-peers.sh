@@ -8,7 +8,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 VENV=.peers-venv
-PY=${PYTHON:-python3}
 # Exact pins. OpenCV 4.x rather than the 5.x series pip also offers: 5.x moves StereoSGBM out of
 # calib3d into a new module layout, and the 4.x API is the one OpenCV's tutorials describe.
 PINS=(
@@ -17,17 +16,9 @@ PINS=(
   "tifffile==2026.3.3"
 )
 
-if ! "$PY" -c 'import venv, ensurepip' >/dev/null 2>&1; then
-  echo "python3 venv/ensurepip missing; installing python3-venv with apt-get" >&2
-  SUDO=""
-  [ "$(id -u)" -ne 0 ] && SUDO=sudo
-  $SUDO apt-get update
-  $SUDO apt-get install -y python3-venv
-fi
-
-if [ ! -x "$VENV/bin/python" ]; then
-  "$PY" -m venv "$VENV"
-fi
+# shellcheck source=lib/venv.sh
+source scripts/lib/venv.sh
+make_venv "$VENV"
 
 if "$VENV/bin/python" - "${PINS[@]}" <<'PYEOF'
 import sys

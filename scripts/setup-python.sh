@@ -9,15 +9,9 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 VENV=.venv-py
-PY=${PYTHON:-python3}
-if ! "$PY" -c 'import venv, ensurepip' >/dev/null 2>&1; then
-    echo "setup-python: python3 venv/ensurepip missing; installing python3-venv with apt-get" >&2
-    SUDO=""
-    [ "$(id -u)" -ne 0 ] && SUDO=sudo
-    $SUDO apt-get update
-    $SUDO apt-get install -y python3-venv
-fi
-[ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+# shellcheck source=lib/venv.sh
+source scripts/lib/venv.sh
+make_venv "$VENV"
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check -r python/requirements-test.txt
 # --force-reinstall --no-deps: the package is rebuilt from this checkout even at an unchanged
 # version number, and its dependencies stay the pinned ones above

@@ -336,8 +336,8 @@ impl Matcher {
             infer_ms,
             write_ms: ms_since(t),
         };
-        let mut done = self.finished(views.size(), scene, timings);
-        done.warnings = views.warnings(Some((&job.left, &job.right)));
+        let warnings = views.warnings(Some((&job.left, &job.right)));
+        let done = self.finished(views.size(), scene, timings, warnings);
         Ok(report(job, &setup, done))
     }
 
@@ -368,8 +368,7 @@ impl Matcher {
             preview: None,
             settings: settings.clone(),
         };
-        let mut done = self.finished(size, scene, timings);
-        done.warnings = views.warnings(None);
+        let done = self.finished(size, scene, timings, views.warnings(None));
         let report = report(&job, &setup, done);
         let missing = || crate::error::Error::Mismatch("in-memory outputs missing".into());
         Ok(Matched {
@@ -464,9 +463,15 @@ impl Matcher {
         ))
     }
 
-    fn finished(&self, size: (usize, usize), scene: Scene, timings: InferTimings) -> Finished {
+    fn finished(
+        &self,
+        size: (usize, usize),
+        scene: Scene,
+        timings: InferTimings,
+        warnings: Vec<String>,
+    ) -> Finished {
         Finished {
-            warnings: Vec::new(),
+            warnings,
             lib: self.lib.clone(),
             threads: self.threads,
             size,
