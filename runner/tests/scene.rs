@@ -478,19 +478,22 @@ fn scene_stats_make_tiles_agree_with_the_whole_image_on_the_shipped_model() {
         !whole_text.contains("whole-scene statistics"),
         "{whole_text}"
     );
-    let (tiled_text, tiled, tiled_r) = infer("tiled", &["--tile", "256"]);
+    // The margin this test's tolerances were measured with (the tiny model's reach is ~60 px).
+    let (tiled_text, tiled, tiled_r) = infer("tiled", &["--tile", "256", "--margin", "128"]);
     assert!(
         tiled_text.contains("whole-scene statistics"),
         "{tiled_text}"
     );
-    let (_, own, _) = infer("own", &["--tile", "256", "--scene-stats", "never"]);
+    let (_, own, _) = infer(
+        "own",
+        &["--tile", "256", "--margin", "128", "--scene-stats", "never"],
+    );
     let (max, mean) = abs_diff(&whole, &tiled);
     let (rmax, rmean) = abs_diff(&whole_r, &tiled_r);
     let (omax, omean) = abs_diff(&whole, &own);
     eprintln!(
-        "512 px, tile 256, margin {}: scene stats max {max:.2e} mean {mean:.2e} (right view max \
-         {rmax:.2e} mean {rmean:.2e}); per-tile stats max {omax:.2e} mean {omean:.2e}",
-        cbem_runner::infer::DEFAULT_MARGIN
+        "512 px, tile 256, margin 128: scene stats max {max:.2e} mean {mean:.2e} (right view max \
+         {rmax:.2e} mean {rmean:.2e}); per-tile stats max {omax:.2e} mean {omean:.2e}"
     );
     // Measured (2 threads): max 5.8e-4 / mean 2.1e-5 px left, 3.7e-4 / 2.0e-5 right, against
     // 3.6 / 0.16 px with per-tile statistics. With equal statistics what is left is the part of

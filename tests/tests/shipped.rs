@@ -171,3 +171,26 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         );
     }
 }
+
+/// Every shipped folder's `core.onnx` is exactly what this build emits from the folder's own
+/// weights and config (`cbem reemit`), so a change of the graph emission cannot land without the
+/// shipped graphs being re-emitted (and parity-tested) with it.
+#[test]
+fn shipped_core_graphs_are_this_builds_emission() {
+    for name in ["tiny", "default", "real"] {
+        let src = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../models")
+            .join(name);
+        let shipped = Manifest::load(&src).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        for entry in std::fs::read_dir(&src).unwrap() {
+            let path = entry.unwrap().path();
+            std::fs::copy(&path, tmp.path().join(path.file_name().unwrap())).unwrap();
+        }
+        let got = cbem_train::export::reemit_core(tmp.path()).unwrap();
+        assert_eq!(
+            got.core.sha256, shipped.core.sha256,
+            "models/{name}/core.onnx is not this build's emission: run `cbem reemit --model models/{name}`"
+        );
+    }
+}

@@ -143,6 +143,16 @@ impl Window for Plane {
     }
 }
 
+impl Window for &Plane {
+    fn width(&self) -> usize {
+        self.width
+    }
+
+    fn window(&mut self, x0: usize, x1: usize, y0: usize, y1: usize) -> Result<Plane> {
+        Ok(self.crop(x0, y0, x1 - x0, y1 - y0))
+    }
+}
+
 /// A view mirrored left to right: its column x is the inner view's column width - 1 - x.
 pub struct Flipped<'a, W: Window>(pub &'a mut W);
 

@@ -31,7 +31,9 @@ pub struct Engine {
 }
 
 /// One onnxruntime session with the runner's settings: full graph optimisation, `threads`
-/// intra-op threads, one inter-op thread.
+/// intra-op threads, one inter-op thread, and no memory pattern: the pattern is planned per input
+/// shape and kept, and tiles come in several shapes (border tiles, upscaled sub-windows), so it
+/// only added peak memory (-22 % peak RSS without it, same speed; docs/DESIGN.md §8).
 fn build_session(
     env: &ort::environment::Environment,
     dir: &Path,
@@ -50,6 +52,7 @@ fn build_session(
                 .map_err(ort::Error::<()>::from)
         })
         .and_then(|b| b.with_inter_threads(1).map_err(ort::Error::<()>::from))
+        .and_then(|b| b.with_memory_pattern(false).map_err(ort::Error::<()>::from))
         .map_err(|e| Error::ort(ctx(), e))?
         .commit_from_file(file)
         .map_err(|e| Error::ort(format!("model {}: loading {name}", dir.display()), e))

@@ -3,9 +3,16 @@
 
 use super::resample::{downsample_mean, upsample_cubic};
 use crate::error::{Error, Param, ParamProblem, Result};
+use crate::infer::plan::{run_band, Plan};
+use crate::infer::DEFAULT_MARGIN;
 use crate::ort::{Engine, ViewStats};
 use cbem_core::plane::Plane;
 use std::borrow::Cow;
+
+/// The smallest pixel budget of an upscaled run's sub-windows: below about a megapixel the
+/// margin and reach every sub-window repeats cost more than the memory they save (a 1 Mpx
+/// window peaks at about 0.85 GiB with the default model).
+pub const PIECE_MIN_PX: usize = 1 << 20;
 
 /// The core graph's (disparity, sigma) for the pair with the core run on the views upsampled by
 /// the integer `scale` (bicubic); both come back as the mean of each scale x scale block divided
@@ -34,7 +41,12 @@ pub fn core_scaled(
     } else {
         (Cow::Borrowed(left), Cow::Borrowed(right))
     };
-    let (mut disparity, mut sigma) = engine.core(&lu, &ru, stats)?;
+    let (mut disparity, mut sigma) = if scale > 1 {
+        let budget = (left.width * left.height).max(PIECE_MIN_PX);
+        core_in_pieces(engine, &lu, &ru, stats, budget)?
+    } else {
+        engine.core(&lu, &ru, stats)?
+    };
     drop((lu, ru));
     if scale > 1 {
         let gain = 1.0 / scale as f32;
@@ -57,5 +69,74 @@ pub fn run_scaled(
     match engine.cbem_score(left, right, &disparity, &sigma)? {
         Some(score) => Ok((disparity, score)),
         None => Ok((disparity, sigma)),
+    }
+}
+
+/// The core on upsampled views, cut into sub-windows no larger than `budget` pixels (the base
+/// run's window, at least [`PIECE_MIN_PX`]), so that the upscaled run's memory stays that of the base run instead of
+/// scale^2 times it (docs/DESIGN.md §8). Sub-windows take the default context margin and the
+/// model's whole search reach in the upsampled pixels, exactly like scene tiles, and the
+/// statistics of the whole upsampled window (when the graph takes them) so that the sub-windows
+/// are standardised as the window would be. A graph without statistics inputs runs whole.
+fn core_in_pieces(
+    engine: &mut Engine,
+    left: &Plane,
+    right: &Plane,
+    stats: Option<(ViewStats, ViewStats)>,
+    budget: usize,
+) -> Result<(Plane, Plane)> {
+    let (w, h) = (left.width, left.height);
+    let (dmin, dmax) = engine.range_at(1);
+    let margin = DEFAULT_MARGIN;
+    let reach = (dmax.max(0.0).ceil() + (-dmin).max(0.0).ceil()) as usize;
+    let tile = sub_tile(budget, margin, reach);
+    if w * h <= budget || !engine.has_stats() || tile >= w.max(h) {
+        return engine.core(left, right, stats);
+    }
+    let stats = stats.unwrap_or_else(|| (plane_stats(left), plane_stats(right)));
+    let plan = Plan::new(w, h, tile, margin, dmin, dmax);
+    let mut disp = vec![0f32; w * h];
+    let mut sigma = vec![0f32; w * h];
+    let (mut l, mut r) = (left, right);
+    for band in plan.rows() {
+        let run = |a: &Plane, b: &Plane, _| engine.core(a, b, Some(stats));
+        run_band(&plan, &mut l, &mut r, band, 0, run, |t| {
+            let (x0, x1) = t.cols;
+            for (k, y) in (t.rows.0..t.rows.1).enumerate() {
+                let src = k * t.disp.width..(k + 1) * t.disp.width;
+                disp[y * w + x0..y * w + x1].copy_from_slice(&t.disp.data[src.clone()]);
+                sigma[y * w + x0..y * w + x1].copy_from_slice(&t.sigma.data[src]);
+            }
+            Ok(())
+        })?;
+    }
+    Ok((Plane::new(w, h, disp), Plane::new(w, h, sigma)))
+}
+
+/// The largest tile side (a multiple of 32, at least 64) whose window, with `margin` on every
+/// side and `reach` extra columns, holds at most `budget` pixels.
+fn sub_tile(budget: usize, margin: usize, reach: usize) -> usize {
+    let fits = |t: usize| (t + 2 * margin + reach) * (t + 2 * margin) <= budget;
+    let mut t = (budget as f64).sqrt() as usize / 32 * 32;
+    while t > 64 && !fits(t) {
+        t -= 32;
+    }
+    t.max(64)
+}
+
+/// Mean and population standard deviation of a plane, as the graph's own standardisation
+/// computes them (the graph adds its epsilon to the std itself).
+fn plane_stats(p: &Plane) -> ViewStats {
+    let n = p.data.len().max(1) as f64;
+    let mean = p.data.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let var = p
+        .data
+        .iter()
+        .map(|&v| (v as f64 - mean).powi(2))
+        .sum::<f64>()
+        / n;
+    ViewStats {
+        mean: mean as f32,
+        std: var.sqrt() as f32,
     }
 }

@@ -33,6 +33,9 @@ enum Cmd {
     Finetune(cmd::finetune::FinetuneArgs),
     /// Export a trained run to a model folder (core.onnx, weights, model.json).
     Export(cmd::export::ExportArgs),
+    /// Rebuild a model folder's core.onnx from its weights with this version's graph (same
+    /// function, faster ops); weights and cbem.onnx stay as they are
+    Reemit(cmd::export::ReemitArgs),
     /// Train CBEM (error prediction) on labelled pairs with a trained core run frozen.
     TrainCbem(cmd::cbem::TrainCbemArgs),
     /// AUROC of a CBEM run's score and of the core's raw sigma for |error| > 1 px.
@@ -53,6 +56,7 @@ fn run(cmd: Cmd) -> anyhow::Result<()> {
         Cmd::Train(a) => cmd::train::run(a),
         Cmd::Finetune(a) => cmd::finetune::run(a),
         Cmd::Export(a) => cmd::export::run(a),
+        Cmd::Reemit(a) => cmd::export::reemit(a),
         Cmd::TrainCbem(a) => cmd::cbem::train(a),
         Cmd::EvalCbem(a) => cmd::cbem::eval(a),
         Cmd::ExportCbem(a) => cmd::cbem::export(a),

@@ -33,3 +33,23 @@ pub fn run(a: ExportArgs) -> Result<()> {
     );
     Ok(())
 }
+
+/// Arguments of `cbem reemit`.
+#[derive(Debug, Args)]
+pub struct ReemitArgs {
+    /// Model folder whose core.onnx is rebuilt from its core.safetensors and model.json.
+    #[arg(long)]
+    model: PathBuf,
+}
+
+/// Runs `cbem reemit`.
+pub fn reemit(a: ReemitArgs) -> Result<()> {
+    let m = cbem_train::export::reemit_core(&a.model)?;
+    println!(
+        "re-emitted {} in {} (core.onnx sha256 {})",
+        m.name,
+        a.model.display(),
+        &m.core.sha256[..16]
+    );
+    Ok(())
+}

@@ -97,10 +97,10 @@ impl RefineStage {
         let hyps = ops::emit_refine_hypotheses(g, d_prev, sigma_prev, &s, &eps, n, self.lim);
         let cg = self.rc.gwc_channels;
         let cc = self.rc.concat_channels;
-        let right = g.concat(&[&fr.0, &fr.1], 1);
-        let wr = ops::emit_warp_features(g, &right, &hyps, cg + cc, n);
-        let wg = g.slice(&wr, &[0], &[cg as i64], &[1]);
-        let wc = g.slice(&wr, &[cg as i64], &[(cg + cc) as i64], &[1]);
+        // one set of taps for both right feature maps: no concat of the sources, no slices
+        let taps = ops::emit_warp_taps(g, &fr.0, &hyps, n);
+        let wg = ops::emit_warp_gather(g, &fr.0, &taps, cg);
+        let wc = ops::emit_warp_gather(g, &fr.1, &taps, cc);
         let glu = g.unsqueeze(&fl.0, &[2]);
         let gc = ops::emit_group_corr5(g, &glu, &wg, cg, self.rc.groups);
         let clu = g.unsqueeze(&fl.1, &[2]);

@@ -28,4 +28,6 @@ pub use resize::{
 pub use volume::{
     emit_group_corr, emit_group_corr5, emit_shift_x, group_corr, group_corr5, shift_x,
 };
-pub use warp::{emit_warp_features, flip_x, warp_features, warp_x};
+pub use warp::{
+    emit_warp_features, emit_warp_gather, emit_warp_taps, flip_x, warp_features, warp_x, WarpTaps,
+};

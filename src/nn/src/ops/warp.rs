@@ -82,9 +82,8 @@ pub fn warp_features(f: &Tensor, disp: &Tensor) -> Result<Tensor> {
     g0.broadcast_mul(&w0)? + g1.broadcast_mul(&w1)?
 }
 
-/// ONNX emission of [`warp_features`]: Floor, Min/Max clamping, GatherElements along x on the
-/// features expanded over the hypotheses, and the same weights (exact, runs on every backend).
-/// `channels` and `hyps` are the static C and D.
+/// ONNX emission of [`warp_features`]: [`emit_warp_taps`] then [`emit_warp_gather`]. `channels`
+/// and `hyps` are the static C and D.
 pub fn emit_warp_features(
     g: &mut GraphBuilder,
     f: &str,
@@ -92,7 +91,29 @@ pub fn emit_warp_features(
     channels: usize,
     hyps: usize,
 ) -> String {
-    let shape = g.node("Shape", &[f], vec![]);
+    let taps = emit_warp_taps(g, f, disp, hyps);
+    emit_warp_gather(g, f, &taps, channels)
+}
+
+/// The two linear-interpolation taps of a warp by float hypotheses, shared by every tensor warped
+/// with the same hypotheses: flat int64 indices into the source's pixels (one index per output
+/// sample, never expanded over channels) and their weights [N, D, H, W, 1], zero where a tap
+/// falls outside the image.
+#[derive(Debug, Clone)]
+pub struct WarpTaps {
+    idx: [String; 2],
+    weight: [String; 2],
+    /// [N, D, H, W] as an int64 shape tensor, the output's shape but for the channels.
+    nhw: String,
+}
+
+/// Emits the taps of [`warp_features`] for hypotheses `disp` [N, D, H, W] over sources shaped
+/// like `like` [N, C, H, W]: Floor, Min/Max clamping and validity exactly as the candle forward,
+/// then flat indices (n H + y) W + x computed in int64 so that no size loses precision.
+pub fn emit_warp_taps(g: &mut GraphBuilder, like: &str, disp: &str, hyps: usize) -> WarpTaps {
+    let shape = g.node("Shape", &[like], vec![]);
+    let n_i = g.slice(&shape, &[0], &[1], &[0]);
+    let h_i = g.slice(&shape, &[2], &[3], &[0]);
     let w_i = g.slice(&shape, &[3], &[4], &[0]);
     let w_f = g.node("Cast", &[&w_i], vec![Attr::Int("to", 1)]);
     let w_s = g.squeeze(&w_f, &[0]);
@@ -119,21 +140,65 @@ pub fn emit_warp_features(
     let omf = g.sub(&one, &frac);
     let w0 = g.mul(&omf, &v0);
     let w1 = g.mul(&frac, &v1);
-    let w0 = g.unsqueeze(&w0, &[1]);
-    let w1 = g.unsqueeze(&w1, &[1]);
-    let over_c = g.const_i64(&[1, channels as i64, 1, 1, 1]);
-    let over_d = g.const_i64(&[1, 1, hyps as i64, 1, 1]);
-    let fu = g.unsqueeze(f, &[2]);
-    let src = g.node("Expand", &[&fu, &over_d], vec![]);
-    let gather = |g: &mut GraphBuilder, x: &str| {
-        let i = g.node("Cast", &[x], vec![Attr::Int("to", 7)]);
-        let i = g.unsqueeze(&i, &[1]);
-        let i = g.node("Expand", &[&i, &over_c], vec![]);
-        g.node("GatherElements", &[&src, &i], vec![Attr::Int("axis", 4)])
+    let w0 = g.unsqueeze(&w0, &[4]);
+    let w1 = g.unsqueeze(&w1, &[4]);
+    // row offsets (n H + y) W as int64 [N, 1, H, 1]
+    let zero_i = g.const_i64(&[0]);
+    let one_i = g.const_i64(&[1]);
+    let range = |g: &mut GraphBuilder, n: &str| {
+        let z = g.squeeze(&zero_i, &[0]);
+        let o = g.squeeze(&one_i, &[0]);
+        let n = g.squeeze(n, &[0]);
+        g.node("Range", &[&z, &n, &o], vec![])
     };
-    let g0 = gather(g, &x0c);
-    let g1 = gather(g, &x1c);
-    let a = g.mul(&g0, &w0);
-    let b = g.mul(&g1, &w1);
-    g.add(&a, &b)
+    let ns = range(g, &n_i);
+    let ys = range(g, &h_i);
+    let ns = g.unsqueeze(&ns, &[1, 2, 3]);
+    let ys = g.unsqueeze(&ys, &[0, 1, 3]);
+    let nh = g.mul(&ns, &h_i);
+    let rows = g.add(&nh, &ys);
+    let off = g.mul(&rows, &w_i);
+    let flat = |g: &mut GraphBuilder, x: &str| {
+        let i = g.node("Cast", &[x], vec![Attr::Int("to", 7)]);
+        let i = g.add(&i, &off);
+        let all = g.const_i64(&[-1]);
+        g.node("Reshape", &[&i, &all], vec![])
+    };
+    let idx = [flat(g, &x0c), flat(g, &x1c)];
+    let dn = g.const_i64(&[hyps as i64]);
+    let hw = g.slice(&shape, &[2], &[4], &[0]);
+    let nhw = g.concat(&[&n_i, &dn, &hw], 0);
+    WarpTaps {
+        idx,
+        weight: [w0, w1],
+        nhw,
+    }
+}
+
+/// Warps `f` [N, C, H, W] (C = `channels`, static) with `taps`. The source is made channels-last,
+/// [N*H*W, C], so that each Gather index copies a run of C floats instead of one (onnxruntime's
+/// Gather costs per index); the two taps are weighted and summed in that layout and one Transpose
+/// brings the sum to [N, C, D, H, W] (docs/DESIGN.md §7, the warp as Gather).
+pub fn emit_warp_gather(g: &mut GraphBuilder, f: &str, taps: &WarpTaps, channels: usize) -> String {
+    let nhwc = g.node(
+        "Transpose",
+        &[f],
+        vec![Attr::Ints("perm", vec![0, 2, 3, 1])],
+    );
+    let rows_c = g.const_i64(&[-1, channels as i64]);
+    let fl = g.node("Reshape", &[&nhwc, &rows_c], vec![]);
+    let c1 = g.const_i64(&[channels as i64]);
+    let out_shape = g.concat(&[&taps.nhw, &c1], 0);
+    let mut parts = Vec::new();
+    for (idx, w) in taps.idx.iter().zip(&taps.weight) {
+        let s = g.node("Gather", &[&fl, idx], vec![Attr::Int("axis", 0)]);
+        let s = g.node("Reshape", &[&s, &out_shape], vec![]);
+        parts.push(g.mul(&s, w));
+    }
+    let sum = g.add(&parts[0], &parts[1]);
+    g.node(
+        "Transpose",
+        &[&sum],
+        vec![Attr::Ints("perm", vec![0, 4, 1, 2, 3])],
+    )
 }

@@ -5,4 +5,4 @@ pub mod cbem;
 pub mod model_folder;
 
 pub use self::cbem::export_cbem;
-pub use self::model_folder::{export_run, INPUT_DESCRIPTION};
+pub use self::model_folder::{export_run, reemit_core, INPUT_DESCRIPTION};

@@ -67,3 +67,25 @@ pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {
     m.save(out)?;
     Ok(m)
 }
+
+/// Re-emits `core.onnx` of the model folder `dir` from its weights and the model config in its
+/// `model.json`, with this build's graph emission, and records the new checksum. The weights,
+/// `cbem.onnx` and the rest of the manifest stay as they are: a graph change that computes the
+/// same function (the parity tests) reaches shipped folders without retraining
+/// (docs/DESIGN.md §7).
+pub fn reemit_core(dir: &Path) -> Result<Manifest> {
+    let mut m = Manifest::load(dir)?;
+    m.verify(dir)?;
+    let (cfg, vm) = crate::core_training::load_init(dir)?;
+    let vb =
+        candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &candle_core::Device::Cpu);
+    let model = cbem_nn::model::CoreModel::new(vb, &cfg)?;
+    let core = dir.join(&m.core.file);
+    fsutil::write_atomic(&core, &cbem_export::encode(&model.to_onnx()?))?;
+    m.core.sha256 = sha256_file(&core)?;
+    if m.provenance.is_object() {
+        m.provenance["graph_emitter"] = format!("cbem {}", env!("CARGO_PKG_VERSION")).into();
+    }
+    m.save(dir)?;
+    Ok(m)
+}

@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Runner benchmark (docs/DESIGN.md §8): s/Mpx and peak RSS of `cbem-run infer` at its default
+# settings and with --scales 1 on a SIZE x SIZE scene (default 2048) mirrored from the bundled
+# sample pair, then the core graph alone on one whole 1024 px window, each the median of REPS
+# runs (default 3) made side by side in this one invocation. Each configuration runs in its own
+# process, so that its peak RSS is its own.
+#   CBEM_BENCH_SIZE=8192 for the memory-flatness check; MODEL=<folder> for another model;
+#   CBEM_BENCH_OLD=<cbem-run binary> adds that build's rows next to this one's.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+SIZE="${CBEM_BENCH_SIZE:-2048}"
+REPS="${CBEM_BENCH_REPS:-3}"
+MODEL="${MODEL:-models/default}"
+bash scripts/setup-ort.sh >/dev/null
+cargo build --release --locked -p cbem-runner >/dev/null 2>&1 || cargo build --release --locked -p cbem-runner
+RUNS=(target/release/cbem-run)
+[ -n "${CBEM_BENCH_OLD:-}" ] && RUNS+=("$CBEM_BENCH_OLD")
+T="$(mktemp -d)"
+trap 'rm -rf "$T"' EXIT
+S=samples/city-c/SYN_3001_000
+"${RUNS[0]}" dev mosaic --left "${S}_LEFT_RGB.tif" --right "${S}_RIGHT_RGB.tif" --size "$SIZE" \
+    --out "$T/scene" >/dev/null
+"${RUNS[0]}" dev mosaic --left "${S}_LEFT_RGB.tif" --right "${S}_RIGHT_RGB.tif" --size 1024 \
+    --out "$T/win" >/dev/null
+median() { python3 -c 'import statistics,sys; print("%.3f" % statistics.median(float(v) for v in sys.argv[1:]))' "$@"; }
+row() { # label binary scene extra-args...
+    local label="$1" bin="$2" scene="$3"; shift 3
+    local secs=() rss=()
+    for _ in $(seq "$REPS"); do
+        "$bin" --json infer --model "$MODEL" --left "${scene}_LEFT_RGB.tif" \
+            --right "${scene}_RIGHT_RGB.tif" --out "$T/out.tif" "$@" > "$T/r.json"
+        secs+=("$(python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); print(r["timings"]["infer_ms"] / 1e3 / (r["width"] * r["height"] / 1e6))' "$T/r.json")")
+        rss+=("$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["peak_rss_mib"])' "$T/r.json")")
+    done
+    printf '%-44s %10s %12s\n' "$label" "$(median "${secs[@]}")" "$(median "${rss[@]}")"
+}
+printf '%-44s %10s %12s\n' "configuration (${SIZE}x${SIZE}, $REPS runs)" "s/Mpx" "peak MiB"
+for bin in "${RUNS[@]}"; do
+    tag=""; [ "$bin" != "${RUNS[0]}" ] && tag=" [old]"
+    row "default$tag" "$bin" "$T/scene"
+    row "--scales 1$tag" "$bin" "$T/scene" --scales 1
+    row "core graph + CBEM, one 1024 window$tag" "$bin" "$T/win" --scales 1 --wmf-radius 0 --tile 0
+done
