@@ -4,18 +4,7 @@ use crate::error::{Error, OutputKind, OutputProblem, Param, ParamProblem, RangeE
 use crate::post::{ScaleChoice, WeightedMedian};
 use std::path::{Path, PathBuf};
 
-/// Default interior tile side. With the default margin and the default model's search reach a
-/// tile's window is 1024 x 896 px, whose graph run peaks at about 0.8 GiB; the upscaled run of
-/// two-scale inference is cut to the same size (docs/DESIGN.md §8). Against 512 px tiles with a
-/// 128 px margin this computes 1.6x instead of 2.6x the scene's pixels (2048 px scene).
-pub const DEFAULT_TILE: usize = 768;
-
-/// Default context margin. Measured on the default model (`cbem-run dev receptive`, a real
-/// WorldView-3 pair): a one-pixel change of the left view moves the output by more than 0.1 px
-/// up to 37 px away and by more than 0.01 px up to 59 px; 64 px covers the latter. On a 2048 px
-/// real scene tiles of 768 with this margin differ from the whole-scene run by 0.003 px on
-/// average (3e-6 of the pixels by more than 1 px; 512 / 128 px: 0.0025 px, 1e-6).
-pub const DEFAULT_MARGIN: usize = 64;
+pub use super::plan::{DEFAULT_MARGIN, DEFAULT_TILE};
 
 /// When `infer` feeds whole-scene statistics to the graph's optional stats inputs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]

@@ -3,8 +3,7 @@
 
 use super::resample::{downsample_mean, upsample_cubic};
 use crate::error::{Error, Param, ParamProblem, Result};
-use crate::infer::plan::{run_band, Plan};
-use crate::infer::DEFAULT_MARGIN;
+use crate::infer::plan::{run_band, Plan, DEFAULT_MARGIN};
 use crate::ort::{Engine, ViewStats};
 use cbem_core::plane::Plane;
 use std::borrow::Cow;
