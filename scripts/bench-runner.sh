@@ -6,6 +6,10 @@
 # process, so that its peak RSS is its own.
 #   CBEM_BENCH_SIZE=8192 for the memory-flatness check; MODEL=<folder> for another model;
 #   CBEM_BENCH_OLD=<cbem-run binary> adds that build's rows next to this one's.
+# With the PyTorch peer installed (scripts/setup-peers.sh --torch) it then prints, in the same run:
+# the peer's parity with onnxruntime, the core graph's effective GFLOP/s on onnxruntime and on
+# PyTorch (same input, same threads), and one training step of the small preset in PyTorch next
+# to candle's (`cbem bench`).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -42,3 +46,29 @@ for bin in "${RUNS[@]}"; do
     row "--scales 1$tag" "$bin" "$T/scene" --scales 1
     row "core graph + CBEM, one 1024 window$tag" "$bin" "$T/win" --scales 1 --wmf-radius 0 --tile 0
 done
+
+PY=.peers-venv/bin/python
+if [ -x "$PY" ] && "$PY" -c 'import torch, onnxruntime' 2>/dev/null; then
+    THREADS="${CBEM_BENCH_THREADS:-$(nproc)}"
+    PEER=(env "$PY" peers/torch_core.py --threads "$THREADS")
+    echo
+    echo "PyTorch peer ($THREADS threads): parity with onnxruntime on a 256 crop"
+    "${PEER[@]}" parity --model "$MODEL"
+    echo "core graph alone on one ${CBEM_BENCH_WINDOW:-1024} px window, medians of $REPS (onnxruntime vs PyTorch)"
+    "${PEER[@]}" bench --model "$MODEL" --size "${CBEM_BENCH_WINDOW:-1024}" --reps "$REPS" > "$T/peer.json"
+    python3 - "$T/peer.json" <<'PYEOF'
+import json, sys
+r = json.load(open(sys.argv[1]))
+print("%-44s %10s %12s" % ("engine", "s/Mpx", "GFLOP/s"))
+for k in ("onnxruntime", "torch_contiguous", "torch_channels_last_3d"):
+    print("%-44s %10.3f %12.1f" % (k, r[k]["s_per_mpx"], r[k]["gflop_per_s"]))
+print("convolution GFLOP per Mpx: %.1f; onnxruntime / best PyTorch time: %.2f"
+      % (r["gflop_per_mpx"], r["onnxruntime_vs_torch_best"]))
+PYEOF
+    echo "train step, small preset, crop 128, batch 4 (median of $REPS after a warm-up)"
+    cargo build --release --locked -p cbem >/dev/null 2>&1 || cargo build --release --locked -p cbem
+    RAYON_NUM_THREADS="$THREADS" target/release/cbem bench --presets small --iters "$REPS" | grep "train step"
+    "${PEER[@]}" train --model "$MODEL" --iters "$REPS"
+else
+    echo "(PyTorch peer rows skipped: run scripts/setup-peers.sh --torch)"
+fi

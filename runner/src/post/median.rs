@@ -111,6 +111,22 @@ pub fn score_votes(score: &[f32]) -> Vec<f32> {
 
 const LUT: usize = 1024;
 
+/// How a window's weighted median is found; both give the same value (up to the summation order
+/// of the weights where a cumulative sum lands exactly on half the total).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Select {
+    /// Weighted quickselect with a three-way partition: a few branchy passes over the votes.
+    Quick,
+    /// A weight histogram of the window's value range in [`HIST_BINS`] bins, then the exact
+    /// median among the votes of the one bin where the cumulative weight crosses half: two
+    /// branch-free passes and a select over a few votes (the default).
+    Histogram,
+}
+
+/// Bins of [`Select::Histogram`]: a 15x15 window's 225 votes spread over 64 bins leave a handful
+/// per bin for the exact select.
+pub const HIST_BINS: usize = 64;
+
 /// Whether a disparity value is usable: finite and not the invalid marker.
 pub fn usable(v: f32) -> bool {
     v.is_finite() && v != INVALID_DISP
@@ -161,7 +177,28 @@ pub fn weighted_median_fused(
     p: WeightedMedian,
     guide_std: f32,
     threads: usize,
+    region: (usize, usize, usize, usize),
+) -> Plane {
+    weighted_median_select(
+        cands,
+        guide,
+        p,
+        guide_std,
+        threads,
+        region,
+        Select::Histogram,
+    )
+}
+
+/// [`weighted_median_fused`] with a chosen [`Select`] strategy (the benchmark compares them).
+pub fn weighted_median_select(
+    cands: &[(&Plane, Option<&[f32]>)],
+    guide: &Plane,
+    p: WeightedMedian,
+    guide_std: f32,
+    threads: usize,
     (rx0, rx1, ry0, ry1): (usize, usize, usize, usize),
+    select: Select,
 ) -> Plane {
     let disp = cands.first().expect("at least one candidate").0;
     assert_eq!((disp.width, disp.height), (guide.width, guide.height));
@@ -229,7 +266,11 @@ pub fn weighted_median_fused(
                         let window = (row, xa, xb, g0);
                         gather_row(cands, grow, window, weight, &mut buf, &mut total);
                     }
-                    *o = select_weighted(&mut buf, 0.5 * total).unwrap_or(c);
+                    let m = match select {
+                        Select::Quick => select_weighted(&mut buf, 0.5 * total),
+                        Select::Histogram => select_histogram(&mut buf, 0.5 * total),
+                    };
+                    *o = m.unwrap_or(c);
                 }
             });
         }
@@ -239,7 +280,8 @@ pub fn weighted_median_fused(
 
 /// Pushes every candidate's (value, weight) over one window row onto `buf` and adds the weights
 /// to `total` (one running sum, in the same order as ever, so results stay bit-identical).
-/// `window` = (row start, first and last column, the centre's guide value).
+/// `window` = (row start, first and last column, the centre's guide value). The guide weights
+/// of the row are looked up once and shared by the candidates.
 fn gather_row(
     cands: &[(&Plane, Option<&[f32]>)],
     grow: &[f32],
@@ -248,12 +290,16 @@ fn gather_row(
     buf: &mut Vec<(f32, f32)>,
     total: &mut f32,
 ) {
+    let mut wts = [0f32; 2 * WeightedMedian::MAX_RADIUS + 1];
+    let wts = &mut wts[..grow.len()];
+    for (w, &g) in wts.iter_mut().zip(grow) {
+        *w = weight(g - g0);
+    }
     for (cand, votes) in cands {
         let drow = &cand.data[row + xa..=row + xb];
         match votes {
             None => {
-                for (&v, &g) in drow.iter().zip(grow) {
-                    let wt = weight(g - g0);
+                for (&v, &wt) in drow.iter().zip(wts.iter()) {
                     if wt > 0.0 && usable(v) {
                         buf.push((v, wt));
                         *total += wt;
@@ -262,8 +308,8 @@ fn gather_row(
             }
             Some(sup) => {
                 let srow = &sup[row + xa..=row + xb];
-                for ((&v, &g), &m) in drow.iter().zip(grow).zip(srow) {
-                    let wt = weight(g - g0) * m;
+                for ((&v, &wg), &m) in drow.iter().zip(wts.iter()).zip(srow) {
+                    let wt = wg * m;
                     if wt > 0.0 && usable(v) {
                         buf.push((v, wt));
                         *total += wt;
@@ -320,6 +366,54 @@ fn select_weighted(buf: &mut [(f32, f32)], mut target: f32) -> Option<f32> {
         }
     }
     s.last().map(|p| p.0)
+}
+
+/// [`Select::Histogram`]: the same answer as [`select_weighted`]. The votes are binned over their
+/// own [min, max], the bin where the cumulative weight reaches `target` is found, and only its
+/// votes (moved to the front) go through the exact select, with the weight below the bin taken
+/// off the target. Bins are ordered by value, so every vote below that bin is smaller than every
+/// vote in it.
+fn select_histogram(buf: &mut [(f32, f32)], target: f32) -> Option<f32> {
+    if buf.len() <= 2 * HIST_BINS {
+        // the bins would hold about one vote each: the quickselect is as cheap
+        return select_weighted(buf, target);
+    }
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    for &(v, _) in buf.iter() {
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if lo >= hi {
+        return Some(lo);
+    }
+    // (HIST_BINS - 0.5) / span keeps the maximum inside the last bin despite rounding
+    let scale = (HIST_BINS as f32 - 0.5) / (hi - lo);
+    let bin = |v: f32| (((v - lo) * scale) as usize).min(HIST_BINS - 1);
+    let mut hist = [0f32; HIST_BINS];
+    for &(v, w) in buf.iter() {
+        hist[bin(v)] += w;
+    }
+    let mut below = 0f32;
+    let mut k = HIST_BINS - 1;
+    for (i, &h) in hist.iter().enumerate() {
+        if below + h >= target {
+            k = i;
+            break;
+        }
+        below += h;
+    }
+    if k == HIST_BINS - 1 && below + hist[k] < target {
+        // rounding left the total short of the target: the sorted scan's answer is the maximum
+        return Some(hi);
+    }
+    let mut n = 0;
+    for i in 0..buf.len() {
+        if bin(buf[i].0) == k {
+            buf.swap(n, i);
+            n += 1;
+        }
+    }
+    select_weighted(&mut buf[..n], target - below).or(Some(hi))
 }
 
 /// Standard deviation of a plane's finite values (the guide scale of one whole image).
@@ -399,7 +493,7 @@ mod tests {
             state >> 8
         };
         for case in 0..400 {
-            let n = 1 + (next() % 240) as usize;
+            let n = 1 + (next() % 480) as usize;
             let buf: Vec<(f32, f32)> = (0..n)
                 .map(|_| {
                     // few distinct values in some cases, to exercise the equal band
@@ -426,8 +520,11 @@ mod tests {
                 .map(|p| p.0);
             let got = select_weighted(&mut buf.clone(), 0.5 * total);
             assert_eq!(got, want, "case {case}, n {n}");
+            let hist = select_histogram(&mut buf.clone(), 0.5 * total);
+            assert_eq!(hist, want, "histogram, case {case}, n {n}");
         }
         assert_eq!(select_weighted(&mut [], 1.0), None);
+        assert_eq!(select_histogram(&mut [], 1.0), None);
     }
 
     /// Filtering a region equals filtering everything and keeping the region.
