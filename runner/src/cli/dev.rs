@@ -4,7 +4,7 @@
 
 use crate::error::{Error, Result};
 use crate::ort::{self, Engine};
-use cbem_core::contract::INVALID_DISP;
+use crate::post::median::usable;
 use cbem_core::io::tiff::{SampleType, Source, StripWriter, TileWriter};
 use cbem_core::plane::Plane;
 use clap::{Args, Subcommand};
@@ -154,7 +154,7 @@ fn diff(a: &DiffArgs) -> Result<serde_json::Value> {
     }
     let (w, h, b) = (x.width, x.height, a.border);
     let (mut max, mut sum, mut n, mut over1) = (0.0f64, 0.0f64, 0u64, 0u64);
-    let mut bitwise = 0u64;
+    let (mut bitwise, mut skipped) = (0u64, 0u64);
     let mut yy = b;
     while yy.saturating_add(b) < h {
         let y1 = (yy + 256).min(h - b);
@@ -163,7 +163,9 @@ fn diff(a: &DiffArgs) -> Result<serde_json::Value> {
             for c in b..w.saturating_sub(b) {
                 let (u, v) = (p.data[r * w + c], q.data[r * w + c]);
                 bitwise += u64::from(u.to_bits() != v.to_bits());
-                if u == INVALID_DISP || v == INVALID_DISP {
+                // a ground-truth map marks holes with NaN as well as the -999 marker
+                if !(usable(u) && usable(v)) {
+                    skipped += 1;
                     continue;
                 }
                 let d = f64::from((u - v).abs());
@@ -177,6 +179,7 @@ fn diff(a: &DiffArgs) -> Result<serde_json::Value> {
     }
     Ok(json!({
         "pixels": n,
+        "skipped_invalid": skipped,
         "bitwise_differences": bitwise,
         "max_abs_diff": max,
         "mean_abs_diff": if n > 0 { sum / n as f64 } else { f64::NAN },
@@ -217,4 +220,38 @@ fn receptive(
     }
     out.insert("size".into(), json!(n));
     Ok(serde_json::Value::Object(out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cbem_core::io::tiff::write_disparity_tiff;
+
+    /// A ground-truth map with NaN holes and -999 markers: both are skipped, not averaged.
+    #[test]
+    fn diff_skips_nan_and_marker_pixels() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let (w, h) = (16, 8);
+        let a = Plane::new(w, h, vec![1.0; w * h]);
+        let mut d = vec![1.0; w * h];
+        d[..w].fill(f32::NAN);
+        d[w..2 * w].fill(INVALID);
+        d[3 * w..4 * w].fill(3.0);
+        let b = Plane::new(w, h, d);
+        let (pa, pb) = (dir.path().join("a.tif"), dir.path().join("b.tif"));
+        write_disparity_tiff(&pa, &a, None).expect("write a");
+        write_disparity_tiff(&pb, &b, None).expect("write b");
+        let args = DiffArgs {
+            a: pa,
+            b: pb,
+            border: 0,
+        };
+        let r = diff(&args).expect("diff");
+        assert_eq!(r["pixels"], 6 * w as u64);
+        assert_eq!(r["skipped_invalid"], 2 * w as u64);
+        assert_eq!(r["mean_abs_diff"], 2.0 / 6.0);
+        assert_eq!(r["max_abs_diff"], 2.0);
+    }
+
+    const INVALID: f32 = cbem_core::contract::INVALID_DISP;
 }
