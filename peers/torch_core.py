@@ -284,9 +284,13 @@ def load_model(folder):
     return CoreNet(cfg, load_safetensors(os.path.join(folder, "core.safetensors"))), card
 
 
+INPUT = {"what": None}  # which input the last sample_pair gave, reported in every JSON line
+
+
 def sample_pair(size, seed=0):
     """A centre crop of the bundled samples/city-c pair as intensity in [0, 1] (the runner's input
-    convention: mean of the first three bands over the full scale), or seeded noise."""
+    convention: mean of the first three bands over the full scale), mirrored up to `size` when
+    the sample is smaller; seeded noise where the sample cannot be read. INPUT says which."""
     root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "samples", "city-c")
     try:
         import tifffile
@@ -300,11 +304,14 @@ def sample_pair(size, seed=0):
         if size <= min(h, w):
             y, x = (h - size) // 2, (w - size) // 2
             lt, rt = lt[y : y + size, x : x + size], rt[y : y + size, x : x + size]
+            INPUT["what"] = f"samples/city-c/{names[0]} centre crop"
             return lt[None, None].copy(), rt[None, None].copy()
         reps = -(-size // min(h, w)) + 1
         tile = lambda a: np.pad(a, ((0, reps * h - h), (0, reps * w - w)), mode="reflect")[:size, :size]
+        INPUT["what"] = f"samples/city-c/{names[0]} mirrored"
         return tile(lt)[None, None].copy(), tile(rt)[None, None].copy()
     except (ImportError, OSError, IndexError):
+        INPUT["what"] = f"noise (seed {seed}): the sample pair could not be read"
         rng = np.random.default_rng(seed)
         lt = rng.random((1, 1, size, size), dtype=np.float32)
         return lt, np.roll(lt, 3, axis=3).copy()
@@ -321,6 +328,7 @@ def cmd_parity(a):
     diff = np.abs(d_t - d_o)
     res = {
         "size": a.size,
+        "input": INPUT["what"],
         "max_abs_diff_px": float(diff.max()),
         "mean_abs_diff_px": float(diff.mean()),
         "tolerance_px": PARITY_TOL_PX,
@@ -371,7 +379,8 @@ def cmd_bench(a):
     l, r = torch.from_numpy(ln), torch.from_numpy(rn)
     mpx = a.size * a.size / 1e6
     gflop = conv_flops(model, l, r) / 1e9
-    out = {"size": a.size, "threads": torch.get_num_threads(), "torch": torch.__version__}
+    out = {"size": a.size, "input": INPUT["what"], "threads": torch.get_num_threads()}
+    out["torch"] = torch.__version__
     out["gflop_per_mpx"] = gflop / mpx
 
     def entry(s):
