@@ -13,7 +13,7 @@
 
 use super::lr::{filter_pair, votes_for};
 use super::median::{plane_std, usable, weighted_median_fused, WeightedMedian};
-use super::scaled::{core_scaled, run_scaled};
+use super::scaled::{core_scaled, core_scaled_in};
 use crate::error::{Error, Param, ParamProblem, Result};
 use crate::ort::{Engine, ViewStats};
 use cbem_core::plane::Plane;
@@ -136,7 +136,17 @@ pub fn predict(
         Some(q) => q,
         None => sigma0.clone(),
     };
-    let cands = candidates(engine, left, right, stats, extra, &d0)?;
+    // the upscaled runs answer the tile's interior and the post-filter's halo only
+    let need = region.map(|(x0, x1, y0, y1)| {
+        let (r, w, h) = (p.radius, d0.width, d0.height);
+        (
+            x0.saturating_sub(r),
+            (x1 + r).min(w),
+            y0.saturating_sub(r),
+            (y1 + r).min(h),
+        )
+    });
+    let cands = candidates(engine, left, right, stats, extra, (&d0, &sigma0), need)?;
     if cands.is_empty() {
         let disp = filter_pair(
             engine,
@@ -184,14 +194,17 @@ struct Candidate {
     guard: Option<Vec<f32>>,
 }
 
-/// Runs the scales beyond the base whose shrunk range holds the base run's disparities `d0`.
+/// Runs the scales beyond the base whose shrunk range holds the base run's disparities `d0`,
+/// over `need` (see [`core_scaled_in`]); pixels a run did not compute take the base run's
+/// (disparity, sigma) for CBEM's context and get no vote.
 fn candidates(
     engine: &mut Engine,
     left: &Plane,
     right: &Plane,
     stats: Option<(ViewStats, ViewStats)>,
     extra: &[usize],
-    d0: &Plane,
+    (d0, sigma0): (&Plane, &Plane),
+    need: Option<(usize, usize, usize, usize)>,
 ) -> Result<Vec<Candidate>> {
     let mut cands = Vec::new();
     for &s in extra {
@@ -200,14 +213,22 @@ fn candidates(
         if !spread_inside(&d0.data, lo, hi) {
             continue;
         }
-        let (d, sc) = run_scaled(engine, left, right, stats, s)?;
+        let (mut d, mut sigma) = core_scaled_in(engine, left, right, stats, s, need)?;
+        let mut computed = vec![true; d.data.len()];
+        for (i, c) in computed.iter_mut().enumerate() {
+            if d.data[i].is_nan() {
+                (d.data[i], sigma.data[i], *c) = (d0.data[i], sigma0.data[i], false);
+            }
+        }
+        let sc = engine.cbem_score(left, right, &d, &sigma)?.unwrap_or(sigma);
         let guard = d0
             .data
             .iter()
             .zip(&d.data)
-            .map(|(&a, &b)| {
+            .zip(&computed)
+            .map(|((&a, &b), &c)| {
                 let inside = |x: f32| usable(x) && x >= lo && x < hi;
-                f32::from(u8::from(inside(a) && inside(b)))
+                f32::from(u8::from(c && inside(a) && inside(b)))
             })
             .collect();
         cands.push(Candidate {

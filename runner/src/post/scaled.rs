@@ -3,7 +3,7 @@
 
 use super::resample::{downsample_mean, upsample_cubic};
 use crate::error::{Error, Param, ParamProblem, Result};
-use crate::infer::plan::{run_band, Plan, DEFAULT_MARGIN};
+use crate::infer::plan::{run_tile, Plan, DEFAULT_MARGIN};
 use crate::ort::{Engine, ViewStats};
 use cbem_core::plane::Plane;
 use std::borrow::Cow;
@@ -24,6 +24,24 @@ pub fn core_scaled(
     stats: Option<(ViewStats, ViewStats)>,
     scale: usize,
 ) -> Result<(Plane, Plane)> {
+    core_scaled_in(engine, left, right, stats, scale, None)
+}
+
+/// Input pixels [x0, x1) x [y0, y1) that a run must answer; None: all of them.
+pub type Region = Option<(usize, usize, usize, usize)>;
+
+/// [`core_scaled`] that needs answers only inside `region`: an upscaled run cut into sub-windows
+/// computes only the sub-windows covering it (their context still comes from the whole views)
+/// and leaves NaN elsewhere. A tile's fusion needs its interior and the post-filter's halo, not
+/// the tile's context margin, which the base run has already paid for (docs/DESIGN.md §8).
+pub fn core_scaled_in(
+    engine: &mut Engine,
+    left: &Plane,
+    right: &Plane,
+    stats: Option<(ViewStats, ViewStats)>,
+    scale: usize,
+    region: Region,
+) -> Result<(Plane, Plane)> {
     if scale == 0 {
         return Err(Error::Param {
             param: Param::Scales,
@@ -42,7 +60,8 @@ pub fn core_scaled(
     };
     let (mut disparity, mut sigma) = if scale > 1 {
         let budget = (left.width * left.height).max(PIECE_MIN_PX);
-        core_in_pieces(engine, &lu, &ru, stats, budget)?
+        let up = region.map(|(x0, x1, y0, y1)| (x0 * scale, x1 * scale, y0 * scale, y1 * scale));
+        core_in_pieces(engine, &lu, &ru, stats, budget, up)?
     } else {
         engine.core(&lu, &ru, stats)?
     };
@@ -83,6 +102,7 @@ fn core_in_pieces(
     right: &Plane,
     stats: Option<(ViewStats, ViewStats)>,
     budget: usize,
+    region: Region,
 ) -> Result<(Plane, Plane)> {
     let (w, h) = (left.width, left.height);
     let (dmin, dmax) = engine.range_at(1);
@@ -94,22 +114,32 @@ fn core_in_pieces(
     }
     let stats = stats.unwrap_or_else(|| (plane_stats(left), plane_stats(right)));
     let plan = Plan::new(w, h, tile, margin, dmin, dmax);
-    let mut disp = vec![0f32; w * h];
-    let mut sigma = vec![0f32; w * h];
+    let (rx0, rx1, ry0, ry1) = region.unwrap_or((0, w, 0, h));
+    let (rx1, ry1) = (rx1.min(w), ry1.min(h));
+    let mut disp = vec![f32::NAN; w * h];
+    let mut sigma = vec![f32::NAN; w * h];
     let (mut l, mut r) = (left, right);
-    for band in plan.rows() {
-        let run = |a: &Plane, b: &Plane, _| engine.core(a, b, Some(stats));
-        run_band(&plan, &mut l, &mut r, band, 0, run, |t| {
+    let mut run = |a: &Plane, b: &Plane, _| engine.core(a, b, Some(stats));
+    for rows in spans_in(ry0, ry1, tile) {
+        for cols in spans_in(rx0, rx1, tile) {
+            let t = run_tile(&plan, &mut l, &mut r, cols, rows, 0, &mut run)?;
             let (x0, x1) = t.cols;
             for (k, y) in (t.rows.0..t.rows.1).enumerate() {
                 let src = k * t.disp.width..(k + 1) * t.disp.width;
                 disp[y * w + x0..y * w + x1].copy_from_slice(&t.disp.data[src.clone()]);
                 sigma[y * w + x0..y * w + x1].copy_from_slice(&t.sigma.data[src]);
             }
-            Ok(())
-        })?;
+        }
     }
     Ok((Plane::new(w, h, disp), Plane::new(w, h, sigma)))
+}
+
+/// [a, b) cut into spans of `step` from a: the sub-window interiors over one axis of a region.
+fn spans_in(a: usize, b: usize, step: usize) -> Vec<(usize, usize)> {
+    (a..b)
+        .step_by(step.max(1))
+        .map(|x| (x, (x + step).min(b)))
+        .collect()
 }
 
 /// The largest tile side (a multiple of 32, at least 64) whose window, with `margin` on every
@@ -137,5 +167,17 @@ fn plane_stats(p: &Plane) -> ViewStats {
     ViewStats {
         mean: mean as f32,
         std: var.sqrt() as f32,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn region_spans_start_at_the_region_and_cover_it() {
+        assert_eq!(spans_in(0, 10, 4), vec![(0, 4), (4, 8), (8, 10)]);
+        assert_eq!(spans_in(114, 1550, 800), vec![(114, 914), (914, 1550)]);
+        assert_eq!(spans_in(5, 5, 4), Vec::<(usize, usize)>::new());
     }
 }
