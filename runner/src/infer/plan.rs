@@ -122,8 +122,14 @@ impl Plan {
 }
 
 fn spans(n: usize, step: usize) -> Vec<(usize, usize)> {
-    (0..n.div_ceil(step))
-        .map(|i| (i * step, ((i + 1) * step).min(n)))
+    spans_in(0, n, step)
+}
+
+/// [a, b) cut into spans of `step` from a: tile interiors over one axis of a region.
+pub(crate) fn spans_in(a: usize, b: usize, step: usize) -> Vec<(usize, usize)> {
+    (a..b)
+        .step_by(step.max(1))
+        .map(|x| (x, (x + step).min(b)))
         .collect()
 }
 
@@ -366,6 +372,8 @@ mod tests {
     fn spans_cover_without_overlap() {
         assert_eq!(spans(10, 4), vec![(0, 4), (4, 8), (8, 10)]);
         assert_eq!(spans(8, 8), vec![(0, 8)]);
+        assert_eq!(spans_in(114, 1550, 800), vec![(114, 914), (914, 1550)]);
+        assert_eq!(spans_in(5, 5, 4), Vec::<(usize, usize)>::new());
     }
 
     #[test]

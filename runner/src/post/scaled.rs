@@ -3,7 +3,7 @@
 
 use super::resample::{downsample_mean, upsample_cubic};
 use crate::error::{Error, Param, ParamProblem, Result};
-use crate::infer::plan::{run_tile, Plan, DEFAULT_MARGIN};
+use crate::infer::plan::{run_tile, spans_in, Plan, DEFAULT_MARGIN};
 use crate::ort::{Engine, ViewStats};
 use cbem_core::plane::Plane;
 use std::borrow::Cow;
@@ -134,14 +134,6 @@ fn core_in_pieces(
     Ok((Plane::new(w, h, disp), Plane::new(w, h, sigma)))
 }
 
-/// [a, b) cut into spans of `step` from a: the sub-window interiors over one axis of a region.
-fn spans_in(a: usize, b: usize, step: usize) -> Vec<(usize, usize)> {
-    (a..b)
-        .step_by(step.max(1))
-        .map(|x| (x, (x + step).min(b)))
-        .collect()
-}
-
 /// The largest tile side (a multiple of 32, at least 64) whose window, with `margin` on every
 /// side and `reach` extra columns, holds at most `budget` pixels.
 fn sub_tile(budget: usize, margin: usize, reach: usize) -> usize {
@@ -167,17 +159,5 @@ fn plane_stats(p: &Plane) -> ViewStats {
     ViewStats {
         mean: mean as f32,
         std: var.sqrt() as f32,
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn region_spans_start_at_the_region_and_cover_it() {
-        assert_eq!(spans_in(0, 10, 4), vec![(0, 4), (4, 8), (8, 10)]);
-        assert_eq!(spans_in(114, 1550, 800), vec![(114, 914), (914, 1550)]);
-        assert_eq!(spans_in(5, 5, 4), Vec::<(usize, usize)>::new());
     }
 }
