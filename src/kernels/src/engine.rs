@@ -97,7 +97,7 @@ fn num_threads() -> usize {
     candle_core::utils::get_num_threads().max(1)
 }
 
-/// `s` as f32 when `T` is f32 and the AVX-512 kernel is available.
+/// `s` as f32 when `T` is f32 and a register-blocked kernel (AVX-512 or AVX2) is available.
 fn fast_f32<T: Elem>(s: &[T]) -> Option<&[f32]> {
     if TypeId::of::<T>() == TypeId::of::<f32>() && micro::enabled() {
         // SAFETY: T is f32.
@@ -684,7 +684,7 @@ fn rows_per_item(g: &Geom) -> usize {
     (total / (16 * num_threads())).clamp(1, 8)
 }
 
-/// Forward convolution as an implicit GEMM: the AVX-512 kernel reads
+/// Forward convolution as an implicit GEMM: the register-blocked kernel reads
 /// each tap row straight from the padded input, so no im2col buffer is written at all.
 fn conv_fwd_implicit(g: &Geom, x: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
     let (osz, kc, ow) = (g.osz(), g.kc(), g.o[2]);
@@ -731,7 +731,7 @@ fn conv_fwd_implicit(g: &Geom, x: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f
     y
 }
 
-/// AVX-512 weight gradient: `dw^T[kcol, co] += x_tap[kcol, p] * dy^T[p, co]`, one output row
+/// Register-blocked weight gradient: `dw^T[kcol, co] += x_tap[kcol, p] * dy^T[p, co]`, one output row
 /// at a time, with tap rows read in place from the phase-split padded input; the `dy` rows
 /// are transposed (cheap: `cout_g` values per pixel against `kc * cout_g` multiply-adds).
 /// Transposed back to `[co][kcol]` at the end.

@@ -1,6 +1,9 @@
-//! The portable (gemm crate) f32 path, forced on with `CBEM_KERNELS_NO_AVX512` so that machines
-//! without AVX-512 are covered by the same checks. A separate binary because the kernel choice
-//! is made once per process.
+//! The portable (gemm crate) f32 path, forced on with `CBEM_KERNELS_PORTABLE` so that it is
+//! covered on machines whose detected kernel is AVX-512 or AVX2. A separate binary because the
+//! kernel choice is made once per process: every test sets the variable before its first
+//! kernel call.
+
+mod naive;
 
 use candle_core::{Device, Result, Tensor, Var};
 use cbem_kernels::{
@@ -15,7 +18,7 @@ fn max_rel(a: &Tensor, b: &Tensor) -> Result<f32> {
 
 #[test]
 fn portable_path_matches_candle() -> Result<()> {
-    std::env::set_var("CBEM_KERNELS_NO_AVX512", "1");
+    std::env::set_var("CBEM_KERNELS_PORTABLE", "1");
     let dev = Device::Cpu;
     for (s, p, g) in [(1, 1, 1), (2, 1, 1), (1, 1, 6)] {
         let x = Var::from_tensor(&Tensor::randn(0f32, 1., (2, 6, 13, 17), &dev)?)?;
@@ -58,4 +61,10 @@ fn portable_path_matches_candle() -> Result<()> {
         .permute((0, 2, 1, 3, 4))?;
     assert!(max_rel(&y3, &y2.contiguous()?)? < 1e-5);
     Ok(())
+}
+
+#[test]
+fn portable_path_matches_naive_loops() -> Result<()> {
+    std::env::set_var("CBEM_KERNELS_PORTABLE", "1");
+    naive::check_all_f32()
 }

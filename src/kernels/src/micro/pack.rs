@@ -1,0 +1,99 @@
+//! Operand layouts shared by every kernel: A packed in row blocks, B rows in place, C.
+
+use super::isa::Isa;
+
+/// A packed in blocks of `mr` rows, `[block][k][mr]`, for a kernel with `nv` vectors per row.
+pub(crate) struct Packed {
+    pub(super) data: Vec<f32>,
+    pub(super) mr: usize,
+    pub(super) nv: usize,
+    /// The instruction set whose block shapes these are.
+    pub(super) isa: Isa,
+}
+
+/// The block shape of `isa` that wastes the fewest multiply lanes for a `rows x cols` output.
+fn pick_shape(isa: Isa, rows: usize, cols: usize) -> (usize, usize) {
+    let cost = |(mr, nv): (usize, usize)| {
+        let nr = isa.lanes() * nv;
+        (rows.div_ceil(mr) * mr) as f64 * (cols.div_ceil(nr) * nr) as f64
+    };
+    let shapes = isa.shapes();
+    shapes.iter().copied().fold(
+        shapes[0],
+        |best, s| if cost(s) < cost(best) { s } else { best },
+    )
+}
+
+/// Packs `A[m, k] = a[m * rs + k * cs]` (m < rows, k < depth) for an output `cols` wide,
+/// zero-filling the missing rows of the last block. Only called when a kernel is enabled.
+pub(crate) fn pack_a(
+    a: &[f32],
+    rows: usize,
+    depth: usize,
+    rs: usize,
+    cs: usize,
+    cols: usize,
+) -> Packed {
+    let isa = super::isa::isa().expect("pack_a is only called with a kernel enabled");
+    let (mr, nv) = pick_shape(isa, rows, cols);
+    let blocks = rows.div_ceil(mr);
+    let mut data = vec![0.0f32; blocks * depth * mr];
+    for (bi, blk) in data.chunks_mut(depth * mr).enumerate() {
+        for (k, v) in blk.chunks_mut(mr).enumerate() {
+            for (i, x) in v.iter_mut().enumerate() {
+                let m = bi * mr + i;
+                if m < rows {
+                    *x = a[m * rs + k * cs];
+                }
+            }
+        }
+    }
+    Packed { data, mr, nv, isa }
+}
+
+/// Output matrix: pointer and row stride in elements.
+pub(crate) struct Mat {
+    /// First element.
+    pub ptr: *mut f32,
+    /// Row stride in elements.
+    pub ld: usize,
+}
+
+/// How B is laid out.
+#[derive(Clone, Copy)]
+pub(crate) enum BLayout<'a> {
+    /// Row-major with this row stride.
+    Rows(usize),
+    /// Row k starts at `b + offs[k]` (implicit GEMM: rows are shifted views of the padded
+    /// input, so no im2col buffer is built).
+    Offsets(&'a [usize]),
+}
+
+/// Where row k of B starts.
+pub(super) trait BRows: Copy {
+    /// # Safety
+    /// `k` must be a row of B.
+    unsafe fn row(self, k: usize) -> *const f32;
+}
+
+/// B rows at a fixed stride.
+#[derive(Clone, Copy)]
+pub(super) struct Strided(pub *const f32, pub usize);
+
+impl BRows for Strided {
+    #[inline(always)]
+    unsafe fn row(self, k: usize) -> *const f32 {
+        self.0.add(k * self.1)
+    }
+}
+
+/// B rows at tabulated offsets.
+#[derive(Clone, Copy)]
+pub(super) struct Offs<'a>(pub *const f32, pub &'a [usize]);
+
+impl BRows for Offs<'_> {
+    #[inline(always)]
+    unsafe fn row(self, k: usize) -> *const f32 {
+        self.0.add(*self.1.get_unchecked(k))
+    }
+}
