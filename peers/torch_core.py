@@ -12,13 +12,16 @@ of the Rust build or runtime, and nothing in the project imports or calls it.
     .peers-venv/bin/python peers/torch_core.py bench   --model models/default --size 1024
     .peers-venv/bin/python peers/torch_core.py train   --model models/default --crop 128 --batch 4
     .peers-venv/bin/python peers/torch_core.py flops   --model models/default --size 512
+    .peers-venv/bin/python peers/torch_core.py seeded  --model models/default --data DIR
 
 `parity` feeds one pair (samples/city-c, centre crop) to this network and to onnxruntime running
 the folder's `core.onnx`, and prints the largest disparity difference (pass: <= 1e-3 px).
 `bench` prints the median inference seconds (and s/Mpx) of each memory format; `train` times one
 training step of the unsupervised loss of docs/DESIGN.md §4 (same crop, batch, loss terms, Adam)
 as `cbem bench --presets small` does for candle; `flops` counts the convolution FLOPs per Mpx
-(torch.utils.flop_counter), from which a benchmark gets an engine's effective GFLOP/s.
+(torch.utils.flop_counter), from which a benchmark gets an engine's effective GFLOP/s;
+`seeded` measures, on US3D-layout pairs with ground truth, a cheaper 2x pass of the two-scale
+run (the last stage alone, seeded by the 1x run) against the full one.
 Every command prints one JSON object on stdout.
 """
 import argparse
@@ -236,13 +239,30 @@ class CoreNet(torch.nn.Module):
 
     memory_format = None
 
-    def forward(self, left, right):
-        """Intensity images [B,1,H,W] in [0,1] -> per-stage (disparity, sigma) at input size."""
-        h, w = left.shape[2:]
-        pad = lambda x: F.pad(
+    @staticmethod
+    def padded(x):
+        """Standardised and replicate-padded to the graph's size multiple."""
+        x = standardize(x)
+        return F.pad(
             x, (0, (-x.shape[3]) % SIZE_MULTIPLE, 0, (-x.shape[2]) % SIZE_MULTIPLE), mode="replicate"
         )
-        lp, rp = pad(standardize(left)), pad(standardize(right))
+
+    def forward_last_seeded(self, left, right, d, sigma):
+        """The last refinement stage alone, seeded with (d, sigma) at the previous stage's
+        resolution and units, as a cascade's own earlier stages would feed it: the disparity at
+        input size."""
+        h, w = left.shape[2:]
+        fls, frs = self.features(self.padded(left)), self.features(self.padded(right))
+        i = len(self.refine_cfg) - 1
+        d, _ = self.refine(i, fls[i + 1], frs[i + 1], d, sigma)
+        f = STAGE1_SCALE >> (i + 1)
+        return up_bilinear(d * f, f)[:, :, :h, :w]
+
+    def forward(self, left, right, native=None):
+        """Intensity images [B,1,H,W] in [0,1] -> per-stage (disparity, sigma) at input size;
+        with a list `native`, each stage's (d, sigma) at its own resolution is appended to it."""
+        h, w = left.shape[2:]
+        lp, rp = self.padded(left), self.padded(right)
         fls, frs = self.features(lp), self.features(rp)
         (gl, cl), (gr, cr) = fls[0], frs[0]
         nd = int(round(2 * self.cfg["dmax"] / STAGE1_SCALE))
@@ -258,6 +278,8 @@ class CoreNet(torch.nn.Module):
             v = v.contiguous(memory_format=self.memory_format)
         hyps = torch.tensor(shifts, dtype=left.dtype).view(1, nd, 1, 1)
         d, sigma = soft_argmin(self.agg1(v), hyps)
+        native = [] if native is None else native
+        native.append((d, sigma))
         stages = []
 
         def full(d, sigma, f):
@@ -267,6 +289,7 @@ class CoreNet(torch.nn.Module):
         stages.append(full(d, sigma, f))
         for i in range(len(self.refine_cfg)):
             d, sigma = self.refine(i, fls[i + 1], frs[i + 1], d, sigma)
+            native.append((d, sigma))
             f //= 2
             stages.append(full(d, sigma, f))
         if self.cfg.get("full_refine"):
@@ -487,6 +510,66 @@ def cmd_train(a):
     return 0
 
 
+def cmd_seeded(a):
+    """EPE of a cheaper 2x pass: the last stage alone on the 2x-upsampled views, seeded with the
+    1x run's last-stage (d, sigma). For a three-stage cascade that output lies at 1/2 of the 1x
+    input, which is 1/4 of the 2x input, in the same pixel units: exactly the resolution and
+    units the 2x run's own stage 2 would hand to its stage 3. Compared with the 1x run and the
+    full 2x pass (bicubic 2x up, 2x2 mean down and halved, as the runner's two-scale run does),
+    each candidate alone, before any fusion."""
+    import glob
+
+    import tifffile
+
+    model, _ = load_model(a.model)
+    if len(model.refine_cfg) < 1:
+        print("torch_core: seeded needs a cascade with a refinement stage", file=sys.stderr)
+        return 2
+    model.eval()
+    names = sorted(glob.glob(os.path.join(a.data, "*_LEFT_RGB.tif")))[: a.pairs]
+    if not names:
+        print(f"torch_core: no *_LEFT_RGB.tif pairs in {a.data}", file=sys.stderr)
+        return 2
+    up2 = lambda x: F.interpolate(x, scale_factor=2, mode="bicubic", align_corners=False).clamp(0, 1)
+    down2 = lambda d: F.avg_pool2d(d, 2) / 2
+
+    def read(path):
+        im = tifffile.imread(path)
+        full = 65535.0 if im.dtype == np.uint16 else 255.0
+        im = (im[..., :3].mean(-1) if im.ndim == 3 else im).astype(np.float32) / full
+        return torch.from_numpy(im)[None, None]
+
+    rows = []
+    with torch.inference_mode():
+        for p in names:
+            l, r = read(p), read(p.replace("_LEFT_RGB", "_RIGHT_RGB"))
+            gt = tifffile.imread(p.replace("_LEFT_RGB", "_LEFT_DSP")).astype(np.float32)
+            ok = np.isfinite(gt) & (gt > -998)
+            epe = lambda d: float(np.abs(d[0, 0].numpy() - gt)[ok].mean())
+            native, t = [], [time.perf_counter()]
+            d1 = model.forward(l, r, native)[-1][0]
+            t.append(time.perf_counter())
+            l2, r2 = up2(l), up2(r)
+            full = down2(model.forward(l2, r2)[-1][0])
+            t.append(time.perf_counter())
+            seeded = down2(model.forward_last_seeded(l2, r2, *native[-1]))
+            t.append(time.perf_counter())
+            rows.append(
+                {
+                    "pair": os.path.basename(p),
+                    "epe_1x": epe(d1),
+                    "epe_2x_full": epe(full),
+                    "epe_2x_seeded": epe(seeded),
+                    "s_1x": t[1] - t[0],
+                    "s_2x_full": t[2] - t[1],
+                    "s_2x_seeded": t[3] - t[2],
+                }
+            )
+    mean = {k: statistics.mean(r[k] for r in rows) for k in rows[0] if k != "pair"}
+    print(json.dumps({"data": a.data, "pairs": rows, "mean": mean}))
+    return 0
+
+
 def cmd_flops(a):
     model, _ = load_model(a.model)
     model.eval()
@@ -510,13 +593,18 @@ def main(argv=None):
     t.add_argument("--crop", type=int, default=128)
     t.add_argument("--batch", type=int, default=4)
     t.add_argument("--iters", type=int, default=3)
+    e = sub.add_parser("seeded")
+    e.add_argument("--model", default="models/default")
+    e.add_argument("--data", required=True)
+    e.add_argument("--pairs", type=int, default=6)
     p.add_argument("--threads", type=int, default=2)
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     if not os.path.isfile(os.path.join(a.model, "core.safetensors")):
         print(f"torch_core: no core.safetensors in {a.model}", file=sys.stderr)
         return 2
-    return {"parity": cmd_parity, "bench": cmd_bench, "train": cmd_train, "flops": cmd_flops}[a.cmd](a)
+    cmds = {"parity": cmd_parity, "bench": cmd_bench, "train": cmd_train, "flops": cmd_flops}
+    return {**cmds, "seeded": cmd_seeded}[a.cmd](a)
 
 
 if __name__ == "__main__":
