@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Runner benchmark (docs/DESIGN.md §8): s/Mpx and peak RSS of `cbem-run infer` at its default
-# settings and with --scales 1 on a SIZE x SIZE scene (default 2048) mirrored from the bundled
-# sample pair, then the core graph alone on one whole 1024 px window, each the median of REPS
-# runs (default 3) made side by side in this one invocation. Each configuration runs in its own
-# process, so that its peak RSS is its own.
+# settings, with the seeded last-stage 2x pass (--upscaled-pass last) and with --scales 1 on a
+# SIZE x SIZE scene (default 2048) mirrored from the bundled sample pair, then the core graph
+# alone on one whole 1024 px window, each the median of REPS runs (default 3) made side by side in
+# this one invocation. Each configuration runs in its own process, so that its peak RSS is its own.
 #   CBEM_BENCH_SIZE=8192 for the memory-flatness check; MODEL=<folder> for another model;
 #   CBEM_BENCH_OLD=<cbem-run binary> adds that build's rows next to this one's.
 # With the PyTorch peer installed (scripts/setup-peers.sh --torch) it then prints, in the same run:
@@ -43,6 +43,9 @@ printf '%-44s %10s %12s\n' "configuration (${SIZE}x${SIZE}, $REPS runs)" "s/Mpx"
 for bin in "${RUNS[@]}"; do
     tag=""; [ "$bin" != "${RUNS[0]}" ] && tag=" [old]"
     row "default$tag" "$bin" "$T/scene"
+    if [ -f "$MODEL/core_last.onnx" ] && "$bin" infer --help | grep -q upscaled-pass; then
+        row "default, --upscaled-pass last$tag" "$bin" "$T/scene" --upscaled-pass last
+    fi
     row "--scales 1$tag" "$bin" "$T/scene" --scales 1
     row "core graph + CBEM, one 1024 window$tag" "$bin" "$T/win" --scales 1 --wmf-radius 0 --tile 0
 done

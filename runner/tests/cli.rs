@@ -434,6 +434,23 @@ fn scales_run_the_core_on_upsampled_views_and_fall_back_outside_their_range() {
     }
 }
 
+/// The seeded last-stage upscaled pass needs the folder's `core_last.onnx`: asking for it with a
+/// model that has none is one line naming the file, and nothing is written; a bad value is a
+/// usage error naming the flag.
+#[test]
+fn seeded_upscaled_pass_needs_its_graph() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let out = dir.path().join("d.tif");
+    let res = infer(&l, &r, &out, &["--upscaled-pass", "last"]);
+    assert_one_line_error(&res, "core_last.onnx");
+    assert_no_output(dir.path(), &out);
+    let res = infer(&l, &r, &out, &["--upscaled-pass", "half"]);
+    assert!(!res.status.success());
+    assert!(String::from_utf8_lossy(&res.stderr).contains("--upscaled-pass"));
+    assert_no_output(dir.path(), &out);
+}
+
 #[test]
 fn bad_post_filter_parameters_are_one_line_and_write_nothing() {
     let dir = tempfile::tempdir().unwrap();

@@ -241,3 +241,49 @@ fn exported_cascade_with_full_refinement_matches_candle() {
         );
     }
 }
+
+/// The seeded last-stage graph (`core_last.onnx`, docs/DESIGN.md §8) against candle's
+/// `forward_last_seeded` at the cascade tolerance, on an even and an odd size, with seeds that
+/// are not a multiple of the stage's block; and the seed must matter (else the test is vacuous).
+#[test]
+fn exported_last_stage_matches_candle_and_follows_its_seed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let out = tmp.path().join("model");
+    write_untrained_run(&run, "tiny3", 12).unwrap();
+    cbem_train::export::export_run(&run, &out, "tiny3").unwrap();
+    let proto = std::fs::read(out.join(cbem_core::contract::files::CORE_LAST_ONNX)).unwrap();
+    let (_, _, model) = load_run(&run).unwrap();
+    let env = cbem_tests::ort_env();
+    let dev = Device::Cpu;
+    for (w, h, shift) in [(96usize, 64usize, 5.0f32), (77, 45, -6.0)] {
+        let (l, r) = textured_pair(w, h, shift);
+        let (lt, rt) = (
+            plane_tensor(&l, &dev).unwrap(),
+            plane_tensor(&r, &dev).unwrap(),
+        );
+        let seed_d = (Tensor::rand(-1f32, 1., (1, 1, h, w), &dev).unwrap() + shift as f64).unwrap();
+        let seed_s = Tensor::rand(0.2f32, 2., (1, 1, h, w), &dev).unwrap();
+        let (cd, cs) = model
+            .forward_last_seeded(&lt, &rt, [None, None], &seed_d, &seed_s)
+            .unwrap();
+        let [sd, ss] = cbem_core::contract::SEED_INPUTS;
+        let ins = [("left", &lt), ("right", &rt), (sd, &seed_d), (ss, &seed_s)];
+        let got = run_onnx(env, &proto, &ins, &cbem_core::contract::CORE_OUTPUTS).unwrap();
+        let (dmax, _) = abs_diff(&flat(&cd), &got[0]);
+        let (smax, _) = abs_diff(&flat(&cs), &got[1]);
+        eprintln!("last stage {w}x{h}: disparity max {dmax:.2e}, sigma max {smax:.2e}");
+        assert!(
+            dmax <= CASCADE_TOL,
+            "{w}x{h}: disparity max abs diff {dmax}"
+        );
+        assert!(smax <= CASCADE_TOL, "{w}x{h}: sigma max abs diff {smax}");
+        // a seed 3 px away moves the answer: the stage searches around its seed
+        let moved = (&seed_d + 3.0).unwrap();
+        let (md, _) = model
+            .forward_last_seeded(&lt, &rt, [None, None], &moved, &seed_s)
+            .unwrap();
+        let (_, mean) = abs_diff(&flat(&md), &flat(&cd));
+        assert!(mean > 0.1, "{w}x{h}: the seed barely matters ({mean})");
+    }
+}

@@ -48,11 +48,13 @@ fn shipped_tiny_model_loads_verifies_and_beats_zero() {
 /// --wmf-radius 0`); the post-filter with votes weighted by CBEM's score (`... --scales 1`) and
 /// with plain votes (`... --scales 1 --no-score-votes`); and the runner's default, scales 1 and 2
 /// fused by the score-weighted post-filter (`cbem-run eval --data samples/city-c --format
-/// us3d`), 2 threads.
+/// us3d`), 2 threads; and the same with the seeded last stage as the upscaled pass (`...
+/// --upscaled-pass last`).
 const DEFAULT_CARD_EPE: f64 = 1.1488;
 const DEFAULT_CARD_EPE_FILTERED: f64 = 1.0088;
 const DEFAULT_CARD_EPE_FILTERED_PLAIN: f64 = 1.0452;
 const DEFAULT_CARD_EPE_FUSED: f64 = 0.9351;
+const DEFAULT_CARD_EPE_FUSED_LAST: f64 = 0.9252;
 /// onnxruntime's kernels differ by CPU (AVX2 vs AVX-512 FMA) and thread count at the 1e-5 px
 /// level; the card rounds to 1e-3. 0.01 px absorbs both and still catches any change of weights,
 /// input normalisation or graph (those move the EPE by 0.05 px or more).
@@ -83,6 +85,7 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
     let mut st_f = DispStats::default();
     let mut st_p = DispStats::default();
     let mut st_m = DispStats::default();
+    let mut st_l = DispStats::default();
     let scales = cbem_runner::post::ScaleChoice::Auto.resolve(engine.has_cbem());
     assert_eq!(
         scales,
@@ -142,20 +145,43 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         );
         assert!(m.score.data.iter().all(|v| (0.0..=1.0).contains(v)));
         st_m.accumulate(&m.disp.data, &gt.data, dmin, dmax);
+        // the same with the seeded last stage as the upscaled pass
+        engine.set_seeded_upscale(true).unwrap();
+        let ml = cbem_runner::post::predict(
+            &mut engine,
+            &s.left,
+            &s.right,
+            None,
+            &scales,
+            post,
+            2,
+            None,
+        )
+        .unwrap();
+        engine.set_seeded_upscale(false).unwrap();
+        assert_eq!(ml.fused, vec![2]);
+        assert!(ml.disp.data != m.disp.data, "the seeded pass did not run");
+        st_l.accumulate(&ml.disp.data, &gt.data, dmin, dmax);
     }
     eprintln!(
         "shipped default on samples/city-c: EPE {:.4}, post-filtered {:.4} (plain votes {:.4}), \
-         scales 1 and 2 fused {:.4}",
+         scales 1 and 2 fused {:.4} (seeded last-stage 2x pass {:.4})",
         st.epe(),
         st_f.epe(),
         st_p.epe(),
-        st_m.epe()
+        st_m.epe(),
+        st_l.epe()
     );
     for (what, got, card) in [
         (
             "EPE with scales 1 and 2 fused",
             st_m.epe(),
             DEFAULT_CARD_EPE_FUSED,
+        ),
+        (
+            "EPE with scales 1 and 2 fused, seeded 2x pass",
+            st_l.epe(),
+            DEFAULT_CARD_EPE_FUSED_LAST,
         ),
         (
             "post-filtered EPE with plain votes",
@@ -191,6 +217,12 @@ fn shipped_core_graphs_are_this_builds_emission() {
         assert_eq!(
             got.core.sha256, shipped.core.sha256,
             "models/{name}/core.onnx is not this build's emission: run `cbem reemit --model models/{name}`"
+        );
+        let sha = |m: &Manifest| m.core_last.as_ref().map(|e| e.sha256.clone());
+        assert_eq!(
+            sha(&got),
+            sha(&shipped),
+            "models/{name}/core_last.onnx is not this build's emission: run `cbem reemit --model models/{name}`"
         );
     }
 }

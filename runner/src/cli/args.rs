@@ -2,7 +2,7 @@
 
 use super::dev;
 use crate::infer::{SceneStats, DEFAULT_MARGIN, DEFAULT_TILE};
-use crate::post::{ScaleChoice, WeightedMedian};
+use crate::post::{ScaleChoice, UpscaledPass, WeightedMedian};
 use cbem_core::cli::FormatArg;
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
@@ -114,6 +114,11 @@ pub struct InferArgs {
     /// disparities lie well inside that range; see the model card for its measured effect.
     #[arg(long, value_name = "LIST", default_value = "auto")]
     pub scales: ScaleChoice,
+    /// How the upscaled runs of a two-scale fusion compute their answer: full (the whole network
+    /// on the upsampled views) or last (its last stage alone, seeded by the base run: about half
+    /// the time of full; needs the model folder's core_last.onnx). See the model card.
+    #[arg(long, value_name = "PASS", default_value = "full")]
+    pub upscaled_pass: UpscaledPass,
     /// Post-filter.
     #[command(flatten)]
     pub post: PostArgs,
@@ -174,6 +179,11 @@ pub struct EvalArgs {
     /// disparities lie well inside that range; see the model card for its measured effect.
     #[arg(long, value_name = "LIST", default_value = "auto")]
     pub scales: ScaleChoice,
+    /// How the upscaled runs of a two-scale fusion compute their answer: full (the whole network
+    /// on the upsampled views) or last (its last stage alone, seeded by the base run: about half
+    /// the time of full; needs the model folder's core_last.onnx). See the model card.
+    #[arg(long, value_name = "PASS", default_value = "full")]
+    pub upscaled_pass: UpscaledPass,
     /// Post-filter.
     #[command(flatten)]
     pub post: PostArgs,

@@ -110,6 +110,7 @@ pub fn infer(
             scene_stats: a.scene_stats,
             post: a.post.filter()?,
             scales: a.scales.clone(),
+            upscaled: a.upscaled_pass,
             progress,
         },
     };
@@ -134,6 +135,7 @@ pub fn eval(
         range: (a.dmin, a.dmax),
         report: a.report.clone(),
         scales: a.scales.clone(),
+        upscaled: a.upscaled_pass,
         post,
         progress,
         lr_baseline: a.lr_baseline,

@@ -6,7 +6,7 @@ use crate::error::{Error, OutputKind, RangeError, Result};
 use crate::infer::job::check_output_parent;
 use crate::ort::{self, Engine};
 use crate::post::lr::lr_distance;
-use crate::post::{fusion, ScaleChoice, WeightedMedian};
+use crate::post::{fusion, ScaleChoice, UpscaledPass, WeightedMedian};
 use crate::preview;
 use cbem_core::contract::sanitize;
 use cbem_core::dataset::{list_pairs, load_sample, Format, PairPaths};
@@ -36,6 +36,8 @@ pub struct EvalJob {
     pub report: Option<PathBuf>,
     /// Input scales the core runs at.
     pub scales: ScaleChoice,
+    /// How the upscaled runs compute their answer.
+    pub upscaled: UpscaledPass,
     /// The post-filter applied to every disparity.
     pub post: WeightedMedian,
     /// Show a progress bar on stderr.
@@ -95,6 +97,7 @@ pub fn eval(job: &EvalJob, ort_lib: Option<&Path>, threads: usize) -> Result<Eva
     let lib = ort::locate(ort_lib)?;
     let env = ort::init(&lib)?;
     let mut engine = Engine::load(&env, &job.model, threads)?;
+    engine.set_seeded_upscale(job.upscaled == UpscaledPass::Last)?;
     let mut post = job.post;
     // score votes need a CBEM score; the report says what was applied
     post.score_votes &= engine.has_cbem();

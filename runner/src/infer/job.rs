@@ -1,7 +1,7 @@
 //! What `infer` is asked to do, and the checks that a job fits together before any expensive work.
 
 use crate::error::{Error, OutputKind, OutputProblem, Param, ParamProblem, RangeError, Result};
-use crate::post::{ScaleChoice, WeightedMedian};
+use crate::post::{ScaleChoice, UpscaledPass, WeightedMedian};
 use std::path::{Path, PathBuf};
 
 pub use super::plan::{DEFAULT_MARGIN, DEFAULT_TILE};
@@ -36,6 +36,8 @@ pub struct Settings {
     pub post: WeightedMedian,
     /// Input scales the core runs at, fused per tile (see [`crate::post::fusion`]).
     pub scales: ScaleChoice,
+    /// How the upscaled runs compute their answer.
+    pub upscaled: UpscaledPass,
     /// Show a progress bar on stderr (only drawn when stderr is a terminal).
     pub progress: bool,
 }
@@ -50,6 +52,7 @@ impl Default for Settings {
             scene_stats: SceneStats::Auto,
             post: WeightedMedian::DEFAULT,
             scales: ScaleChoice::Auto,
+            upscaled: UpscaledPass::Full,
             progress: false,
         }
     }

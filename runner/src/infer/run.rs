@@ -303,6 +303,8 @@ impl Matcher {
         read_ms: f64,
         load_ms: f64,
     ) -> Result<InferReport> {
+        self.engine
+            .set_seeded_upscale(job.settings.upscaled == crate::post::UpscaledPass::Last)?;
         let setup = Setup::new(&job.settings, &self.model, &self.engine, &views)?;
         let geo = (views.left.geo.clone(), views.right.geo.clone());
         let mut outs = Outputs::create(
@@ -344,6 +346,8 @@ impl Matcher {
     /// Matches two views held in memory with `settings`, returning the planes a file run would
     /// write as its disparity and score.
     pub fn match_views(&mut self, mut views: Views, settings: &Settings) -> Result<Matched> {
+        self.engine
+            .set_seeded_upscale(settings.upscaled == crate::post::UpscaledPass::Last)?;
         let setup = Setup::new(settings, &self.model, &self.engine, &views)?;
         let size = views.size();
         let mut outs = Outputs::memory(size);
@@ -388,6 +392,8 @@ impl Matcher {
         cols: (usize, usize),
         rows: (usize, usize),
     ) -> Result<(Plane, Plane)> {
+        self.engine
+            .set_seeded_upscale(settings.upscaled == crate::post::UpscaledPass::Last)?;
         let setup = Setup::new(settings, &self.model, &self.engine, &views)?;
         let plan = setup.plan;
         let on_grid = |(a, b): (usize, usize), n: usize| {

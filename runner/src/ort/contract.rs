@@ -3,7 +3,9 @@
 //! message instead of at the first run with onnxruntime's.
 
 use crate::error::{Error, Result};
-use cbem_core::contract::{CBEM_INPUTS, CBEM_OUTPUT, CORE_INPUTS, CORE_OUTPUTS, STATS_INPUTS};
+use cbem_core::contract::{
+    CBEM_INPUTS, CBEM_OUTPUT, CORE_INPUTS, CORE_OUTPUTS, SEED_INPUTS, STATS_INPUTS,
+};
 use ort::session::Session;
 use ort::value::{TensorElementType, ValueType};
 use std::path::Path;
@@ -11,6 +13,12 @@ use std::path::Path;
 /// Checks the core graph of the model in `dir` and returns whether it has the optional
 /// [`STATS_INPUTS`].
 pub fn check_core(dir: &Path, session: &Session) -> Result<bool> {
+    check_core_inputs(dir, session, &CORE_INPUTS)
+}
+
+/// Checks a core-like graph: image inputs `inputs` (besides the optional statistics) and the
+/// core's outputs; returns whether it has the [`STATS_INPUTS`].
+fn check_core_inputs(dir: &Path, session: &Session, inputs: &[&str]) -> Result<bool> {
     // onnxruntime lists an initializer that is also a graph input among the overridable
     // initializers, not the inputs; both places are looked at so that either listing works.
     let stats_types: Vec<(String, ValueType)> = session
@@ -34,7 +42,7 @@ pub fn check_core(dir: &Path, session: &Session) -> Result<bool> {
             .iter()
             .filter(|o| !STATS_INPUTS.contains(&o.name()))
             .map(|o| (o.name(), o.dtype())),
-        &CORE_INPUTS,
+        inputs,
     )?;
     check_outlets(
         dir,
@@ -43,6 +51,27 @@ pub fn check_core(dir: &Path, session: &Session) -> Result<bool> {
         &CORE_OUTPUTS,
     )?;
     Ok(has_stats)
+}
+
+/// Checks the seeded last-stage graph of the model in `dir`: the core's inputs plus
+/// [`SEED_INPUTS`], the core's outputs, and the statistics inputs (the runner feeds them).
+pub fn check_core_last(dir: &Path, session: &Session) -> Result<()> {
+    if !check_core_inputs(
+        dir,
+        session,
+        &[
+            CORE_INPUTS[0],
+            CORE_INPUTS[1],
+            SEED_INPUTS[0],
+            SEED_INPUTS[1],
+        ],
+    )? {
+        return Err(Error::model(
+            dir,
+            "seeded last-stage graph lacks the statistics inputs",
+        ));
+    }
+    Ok(())
 }
 
 /// Checks the CBEM graph of the model in `dir`.

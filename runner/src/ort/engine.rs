@@ -1,9 +1,11 @@
 //! One loaded model: its manifest and the onnxruntime sessions on its core and CBEM graphs.
 
-use super::contract::{check_cbem, check_core};
+use super::contract::{check_cbem, check_core, check_core_last};
 use super::folder::check_sha;
 use crate::error::{Error, Result};
-use cbem_core::contract::{CBEM_INPUTS, CBEM_OUTPUT, CORE_INPUTS, CORE_OUTPUTS, STATS_INPUTS};
+use cbem_core::contract::{
+    CBEM_INPUTS, CBEM_OUTPUT, CORE_INPUTS, CORE_OUTPUTS, SEED_INPUTS, STATS_INPUTS,
+};
 use cbem_core::manifest::Manifest;
 use cbem_core::plane::Plane;
 use ort::session::builder::GraphOptimizationLevel;
@@ -28,6 +30,22 @@ pub struct Engine {
     session: Session,
     has_stats: bool,
     cbem: Option<Session>,
+    /// The seeded last-stage graph, when the folder has one.
+    last: Option<Session>,
+    /// Whether upscaled runs use [`Engine::core_last`] (docs/DESIGN.md §8).
+    seeded_upscale: bool,
+    /// Run options that hand a session's unused arena memory back after each run: with two
+    /// large graphs in turn, each arena would otherwise keep its own peak.
+    shrink: ort::session::RunOptions,
+}
+
+/// Which core graph a run uses.
+#[derive(Clone, Copy)]
+enum Graph<'a> {
+    /// The whole cascade.
+    Core,
+    /// The last stage alone, with these seeds (disparity, sigma) at the views' size.
+    Last(&'a Plane, &'a Plane),
 }
 
 /// One onnxruntime session with the runner's settings: full graph optimisation, `threads`
@@ -56,6 +74,15 @@ fn build_session(
         .map_err(|e| Error::ort(ctx(), e))?
         .commit_from_file(file)
         .map_err(|e| Error::ort(format!("model {}: loading {name}", dir.display()), e))
+}
+
+/// Run options with onnxruntime's arena shrinkage on for the CPU arena.
+fn shrinking_run_options() -> Result<ort::session::RunOptions> {
+    let ctx = || "preparing onnxruntime run options".to_string();
+    let mut o = ort::session::RunOptions::new().map_err(|e| Error::ort(ctx(), e))?;
+    o.set("memory.enable_memory_arena_shrinkage", "cpu:0")
+        .map_err(|e| Error::ort(ctx(), e))?;
+    Ok(o)
 }
 
 /// A plane as the [1, 1, H, W] tensor the graphs take.
@@ -87,13 +114,52 @@ impl Engine {
                 Some(cb)
             }
         };
+        let last = match &manifest.core_last {
+            None => None,
+            Some(entry) => {
+                let file = check_sha(dir, entry)?;
+                let s = build_session(env, dir, &file, &entry.file, threads)?;
+                check_core_last(dir, &s)?;
+                Some(s)
+            }
+        };
         Ok(Engine {
             dir: dir.to_path_buf(),
             manifest,
             session,
             has_stats,
             cbem,
+            last,
+            seeded_upscale: false,
+            shrink: shrinking_run_options()?,
         })
+    }
+
+    /// Whether the model has the seeded last-stage graph.
+    pub fn has_core_last(&self) -> bool {
+        self.last.is_some()
+    }
+
+    /// Makes upscaled runs use the seeded last stage (on) or the whole cascade (off, the
+    /// default); fails when turning it on for a model without that graph.
+    pub fn set_seeded_upscale(&mut self, on: bool) -> Result<()> {
+        if on && self.last.is_none() {
+            return Err(Error::model(
+                &self.dir,
+                format!(
+                    "has no {}, so its upscaled runs cannot use the seeded last stage \
+                     (a single-stage model has none; re-emitting a cascade's folder adds it)",
+                    cbem_core::contract::files::CORE_LAST_ONNX
+                ),
+            ));
+        }
+        self.seeded_upscale = on;
+        Ok(())
+    }
+
+    /// Whether upscaled runs use the seeded last stage (see [`Engine::set_seeded_upscale`]).
+    pub fn seeded_upscale(&self) -> bool {
+        self.seeded_upscale && self.last.is_some()
     }
 
     /// Whether the model has a CBEM graph, so the error score is CBEM's rather than sigma.
@@ -177,6 +243,40 @@ impl Engine {
         right: &Plane,
         stats: Option<(ViewStats, ViewStats)>,
     ) -> Result<(Plane, Plane)> {
+        self.run_graph(Graph::Core, left, right, stats)
+    }
+
+    /// The seeded last-stage graph's (disparity, sigma) for the pair: the core's last
+    /// refinement stage alone, fed `seed_disp` / `seed_sigma` (the views' size, their pixels)
+    /// in place of the earlier stages' answer. Fails for a model without that graph.
+    pub fn core_last(
+        &mut self,
+        left: &Plane,
+        right: &Plane,
+        stats: Option<(ViewStats, ViewStats)>,
+        seed_disp: &Plane,
+        seed_sigma: &Plane,
+    ) -> Result<(Plane, Plane)> {
+        for p in [seed_disp, seed_sigma] {
+            if (p.width, p.height) != (left.width, left.height)
+                || p.data.len() != p.width * p.height
+            {
+                return Err(Error::Mismatch(format!(
+                    "seeds must be {}x{} like the views, got a {}x{} plane",
+                    left.width, left.height, p.width, p.height
+                )));
+            }
+        }
+        self.run_graph(Graph::Last(seed_disp, seed_sigma), left, right, stats)
+    }
+
+    fn run_graph(
+        &mut self,
+        graph: Graph<'_>,
+        left: &Plane,
+        right: &Plane,
+        stats: Option<(ViewStats, ViewStats)>,
+    ) -> Result<(Plane, Plane)> {
         self.check_pair(left, right)?;
         let (w, h) = (left.width, left.height);
         let shape = [1usize, 1, h, w];
@@ -186,6 +286,11 @@ impl Engine {
             .filter(|_| self.has_stats)
             .map(|(l, r)| [[l.mean, l.std, 1.0], [r.mean, r.std, 1.0]]);
         let mut inputs = ort::inputs![CORE_INPUTS[0] => lt, CORE_INPUTS[1] => rt];
+        if let Graph::Last(sd, ss) = graph {
+            for (name, p) in SEED_INPUTS.iter().zip([sd, ss]) {
+                inputs.push(((*name).into(), tensor(p, shape, name)?.into()));
+            }
+        }
         if let Some(st) = &stats {
             for (name, v) in STATS_INPUTS.iter().zip(st) {
                 let t = TensorRef::from_array_view(([1usize, 3], v.as_slice()))
@@ -194,9 +299,21 @@ impl Engine {
             }
         }
         let dir = self.dir.clone();
-        let outputs = self.session.run(inputs).map_err(|e| {
+        let (session, what) = match graph {
+            Graph::Core => (&mut self.session, "core graph"),
+            Graph::Last(..) => match self.last.as_mut() {
+                Some(s) => (s, "seeded last-stage graph"),
+                None => return Err(Error::model(&dir, "has no seeded last-stage graph")),
+            },
+        };
+        let run = if self.seeded_upscale {
+            session.run_with_options(inputs, &self.shrink)
+        } else {
+            session.run(inputs)
+        };
+        let outputs = run.map_err(|e| {
             Error::ort(
-                format!("model {}: running the core graph on {w}x{h}", dir.display()),
+                format!("model {}: running the {what} on {w}x{h}", dir.display()),
                 e,
             )
         })?;

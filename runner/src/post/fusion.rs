@@ -213,7 +213,8 @@ fn candidates(
         if !spread_inside(&d0.data, lo, hi) {
             continue;
         }
-        let (mut d, mut sigma) = core_scaled_in(engine, left, right, stats, s, need)?;
+        let seed = Some((d0, sigma0));
+        let (mut d, mut sigma) = core_scaled_in(engine, left, right, stats, s, need, seed)?;
         let mut computed = vec![true; d.data.len()];
         for (i, c) in computed.iter_mut().enumerate() {
             if d.data[i].is_nan() {

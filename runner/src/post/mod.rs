@@ -10,3 +10,4 @@ pub mod scaled;
 pub use fusion::{predict, Prediction, ScaleChoice};
 pub use lr::lr_check;
 pub use median::WeightedMedian;
+pub use scaled::UpscaledPass;

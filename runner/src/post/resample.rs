@@ -68,6 +68,27 @@ pub fn upsample_cubic(p: &Plane, factor: usize) -> Plane {
     Plane::new(ow, oh, out)
 }
 
+/// The plane enlarged by an integer `factor`, each value repeated over a factor x factor block
+/// and times `gain` (`factor` turns disparities in input pixels into upsampled pixels). Used for
+/// the seeds of the upscaled last stage, whose graph averages blocks again: nearest keeps that
+/// average the input's own (docs/DESIGN.md §8).
+pub fn upsample_nearest(p: &Plane, factor: usize, gain: f32) -> Plane {
+    assert!(factor >= 1, "upsampling factor must be at least 1");
+    let ow = p.width * factor;
+    let mut out = Vec::with_capacity(ow * p.height * factor);
+    for row in p.data.chunks_exact(p.width.max(1)) {
+        let start = out.len();
+        out.extend(
+            row.iter()
+                .flat_map(|&v| std::iter::repeat_n(v * gain, factor)),
+        );
+        for _ in 1..factor {
+            out.extend_from_within(start..start + ow);
+        }
+    }
+    Plane::new(ow, p.height * factor, out)
+}
+
 /// The plane reduced by an integer `factor`: the mean of each factor x factor block, times
 /// `gain` (1 / factor turns disparities in upsampled pixels back into input pixels). Its size
 /// must be a multiple of `factor`.
@@ -90,6 +111,18 @@ pub fn downsample_mean(p: &Plane, factor: usize, gain: f32) -> Plane {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn nearest_up_then_mean_down_is_the_identity_times_the_gains() {
+        let p = ramp(5, 3);
+        let up = upsample_nearest(&p, 3, 2.0);
+        assert_eq!((up.width, up.height), (15, 9));
+        assert_eq!(up.get(7, 4), 2.0 * p.get(2, 1));
+        let back = downsample_mean(&up, 3, 0.5);
+        for (a, b) in back.data.iter().zip(&p.data) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
 
     fn ramp(w: usize, h: usize) -> Plane {
         let data = (0..w * h)

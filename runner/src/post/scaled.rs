@@ -1,7 +1,7 @@
 //! The core run on views upsampled by an integer scale, its answers brought back to the input's
 //! pixels (see [`super::resample`] for why bicubic up and block means down).
 
-use super::resample::{downsample_mean, upsample_cubic};
+use super::resample::{downsample_mean, upsample_cubic, upsample_nearest};
 use crate::error::{Error, Param, ParamProblem, Result};
 use crate::infer::plan::{run_tile, spans_in, Plan, DEFAULT_MARGIN};
 use crate::ort::{Engine, ViewStats};
@@ -24,8 +24,35 @@ pub fn core_scaled(
     stats: Option<(ViewStats, ViewStats)>,
     scale: usize,
 ) -> Result<(Plane, Plane)> {
-    core_scaled_in(engine, left, right, stats, scale, None)
+    core_scaled_in(engine, left, right, stats, scale, None, None)
 }
+
+/// How an upscaled run of a two-scale fusion computes its answer (docs/DESIGN.md §8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum UpscaledPass {
+    /// The whole cascade on the upsampled views (the default).
+    #[default]
+    Full,
+    /// The cascade's last stage alone on the upsampled views, seeded by the base run's answer:
+    /// about half the time of the full pass (needs the folder's seeded last-stage graph).
+    Last,
+}
+
+impl std::str::FromStr for UpscaledPass {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "full" => Ok(UpscaledPass::Full),
+            "last" => Ok(UpscaledPass::Last),
+            _ => Err(format!("expected full or last, got {s:?}")),
+        }
+    }
+}
+
+/// A base run's (disparity, sigma) at the input's size, in its pixels: the seed of an upscaled
+/// run's last stage when the engine runs upscaled passes seeded (docs/DESIGN.md §8).
+pub type Seed<'a> = Option<(&'a Plane, &'a Plane)>;
 
 /// Input pixels [x0, x1) x [y0, y1) that a run must answer; None: all of them.
 pub type Region = Option<(usize, usize, usize, usize)>;
@@ -34,6 +61,8 @@ pub type Region = Option<(usize, usize, usize, usize)>;
 /// computes only the sub-windows covering it (their context still comes from the whole views)
 /// and leaves NaN elsewhere. A tile's fusion needs its interior and the post-filter's halo, not
 /// the tile's context margin, which the base run has already paid for (docs/DESIGN.md §8).
+/// With a `seed` and an engine set to seeded upscaled runs, the upscaled run is the core's last
+/// stage alone, seeded by it.
 pub fn core_scaled_in(
     engine: &mut Engine,
     left: &Plane,
@@ -41,6 +70,7 @@ pub fn core_scaled_in(
     stats: Option<(ViewStats, ViewStats)>,
     scale: usize,
     region: Region,
+    seed: Seed<'_>,
 ) -> Result<(Plane, Plane)> {
     if scale == 0 {
         return Err(Error::Param {
@@ -58,10 +88,12 @@ pub fn core_scaled_in(
     } else {
         (Cow::Borrowed(left), Cow::Borrowed(right))
     };
+    let seed = seed.filter(|_| scale > 1 && engine.seeded_upscale());
     let (mut disparity, mut sigma) = if scale > 1 {
         let budget = (left.width * left.height).max(PIECE_MIN_PX);
         let up = region.map(|(x0, x1, y0, y1)| (x0 * scale, x1 * scale, y0 * scale, y1 * scale));
-        core_in_pieces(engine, &lu, &ru, stats, budget, up)?
+        let seed = seed.map(|s| (s, scale));
+        core_in_pieces(engine, &lu, &ru, stats, budget, up, seed)?
     } else {
         engine.core(&lu, &ru, stats)?
     };
@@ -103,6 +135,7 @@ fn core_in_pieces(
     stats: Option<(ViewStats, ViewStats)>,
     budget: usize,
     region: Region,
+    seed: Option<((&Plane, &Plane), usize)>,
 ) -> Result<(Plane, Plane)> {
     let (w, h) = (left.width, left.height);
     let (dmin, dmax) = engine.range_at(1);
@@ -110,7 +143,13 @@ fn core_in_pieces(
     let reach = (dmax.max(0.0).ceil() + (-dmin).max(0.0).ceil()) as usize;
     let tile = sub_tile(budget, margin, reach);
     if w * h <= budget || !engine.has_stats() || tile >= w.max(h) {
-        return engine.core(left, right, stats);
+        return match seed {
+            Some((base, k)) => {
+                let (sd, ss) = seed_window(base, k, (0, 0), (w, h));
+                engine.core_last(left, right, stats, &sd, &ss)
+            }
+            None => engine.core(left, right, stats),
+        };
     }
     let stats = stats.unwrap_or_else(|| (plane_stats(left), plane_stats(right)));
     let plan = Plan::new(w, h, tile, margin, dmin, dmax);
@@ -119,9 +158,17 @@ fn core_in_pieces(
     let mut disp = vec![f32::NAN; w * h];
     let mut sigma = vec![f32::NAN; w * h];
     let (mut l, mut r) = (left, right);
-    let mut run = |a: &Plane, b: &Plane, _| engine.core(a, b, Some(stats));
     for rows in spans_in(ry0, ry1, tile) {
         for cols in spans_in(rx0, rx1, tile) {
+            // the window's origin, from where the tile's interior lies inside it
+            let mut run = |a: &Plane, b: &Plane, (ix, _, iy, _): (usize, usize, usize, usize)| {
+                let Some((base, k)) = seed else {
+                    return engine.core(a, b, Some(stats));
+                };
+                let origin = (cols.0 - ix, rows.0 - iy);
+                let (sd, ss) = seed_window(base, k, origin, (a.width, a.height));
+                engine.core_last(a, b, Some(stats), &sd, &ss)
+            };
             let t = run_tile(&plan, &mut l, &mut r, cols, rows, 0, &mut run)?;
             let (x0, x1) = t.cols;
             for (k, y) in (t.rows.0..t.rows.1).enumerate() {
@@ -132,6 +179,23 @@ fn core_in_pieces(
         }
     }
     Ok((Plane::new(w, h, disp), Plane::new(w, h, sigma)))
+}
+
+/// The seed of the upscaled window at `(x0, y0)`, `(w, h)` (upscaled pixels) from the base run's
+/// (disparity, sigma): the base pixels under it, each repeated over a k x k block with its
+/// value times k. Built per window so that no whole-window seed is held (docs/DESIGN.md §8).
+fn seed_window(
+    (d, s): (&Plane, &Plane),
+    k: usize,
+    (x0, y0): (usize, usize),
+    (w, h): (usize, usize),
+) -> (Plane, Plane) {
+    let (bx, by) = (x0 / k, y0 / k);
+    let bw = ((x0 + w).div_ceil(k)).min(d.width) - bx;
+    let bh = ((y0 + h).div_ceil(k)).min(d.height) - by;
+    let (ox, oy) = (x0 - bx * k, y0 - by * k);
+    let up = |p: &Plane| upsample_nearest(&p.crop(bx, by, bw, bh), k, k as f32).crop(ox, oy, w, h);
+    (up(d), up(s))
 }
 
 /// The largest tile side (a multiple of 32, at least 64) whose window, with `margin` on every
@@ -159,5 +223,24 @@ fn plane_stats(p: &Plane) -> ViewStats {
     ViewStats {
         mean: mean as f32,
         std: var.sqrt() as f32,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A window's seed is the crop of the whole upsampled seed, at even and odd origins.
+    #[test]
+    fn seed_window_is_the_crop_of_the_whole_upsampled_seed() {
+        let (w, h) = (7, 5);
+        let d = Plane::new(w, h, (0..w * h).map(|i| i as f32 * 0.5 - 3.0).collect());
+        let s = Plane::new(w, h, (0..w * h).map(|i| 1.0 + (i % 4) as f32).collect());
+        let whole = (upsample_nearest(&d, 2, 2.0), upsample_nearest(&s, 2, 2.0));
+        for (origin, size) in [((0, 0), (14, 10)), ((3, 1), (9, 8)), ((4, 2), (10, 7))] {
+            let (wd, ws) = seed_window((&d, &s), 2, origin, size);
+            assert_eq!(wd, whole.0.crop(origin.0, origin.1, size.0, size.1));
+            assert_eq!(ws, whole.1.crop(origin.0, origin.1, size.0, size.1));
+        }
     }
 }

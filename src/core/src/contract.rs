@@ -15,6 +15,10 @@ pub const CORE_INPUTS: [&str; 2] = ["left", "right"];
 /// The core graph's outputs, in order: disparity and its uncertainty sigma, f32 [1, 1, H, W], px.
 pub const CORE_OUTPUTS: [&str; 2] = ["disparity", "sigma"];
 
+/// The seeded last-stage graph's extra inputs, in order: a disparity and its sigma, f32
+/// [1, 1, H, W] at the views' size, in their pixels (docs/DESIGN.md §8).
+pub const SEED_INPUTS: [&str; 2] = ["seed_disparity", "seed_sigma"];
+
 /// The core graph's optional standardisation inputs, f32 [1, 3] = (mean, std, w) for the left and
 /// the right view; defaults (0, 1, 0) keep each image's own statistics.
 pub const STATS_INPUTS: [&str; 2] = ["left_stats", "right_stats"];
@@ -71,6 +75,9 @@ pub fn sanitize(values: &mut [f32]) -> usize {
 pub mod files {
     /// The core graph.
     pub const CORE_ONNX: &str = "core.onnx";
+    /// The core's last refinement stage alone, seeded by a disparity (optional; the
+    /// two-scale run's cheaper 2x pass).
+    pub const CORE_LAST_ONNX: &str = "core_last.onnx";
     /// The core's weights, named by their VarBuilder paths as in the ONNX initializers.
     pub const CORE_WEIGHTS: &str = "core.safetensors";
     /// The CBEM graph (optional).

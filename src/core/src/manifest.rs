@@ -45,6 +45,10 @@ pub struct Manifest {
     /// The CBEM error-prediction graph, when the model has one.
     #[serde(default)]
     pub cbem: Option<FileEntry>,
+    /// The core's last refinement stage alone, seeded by a disparity (inputs as the core's plus
+    /// `seed_disparity`, `seed_sigma`), when the model has refinement stages.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub core_last: Option<FileEntry>,
     /// The candle weights the graphs were exported from.
     #[serde(default)]
     pub weights: Option<FileEntry>,
@@ -139,6 +143,7 @@ impl Manifest {
     pub fn files(&self) -> Vec<&FileEntry> {
         std::iter::once(&self.core)
             .chain(self.cbem.iter())
+            .chain(self.core_last.iter())
             .chain(self.weights.iter())
             .collect()
     }

@@ -10,7 +10,7 @@ use crate::ops;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 use cbem_core::contract::STATS_INPUTS;
-use cbem_export::{Dim, GraphBuilder};
+use cbem_export::{Attr, Dim, GraphBuilder};
 
 /// One stage's output, brought to input resolution.
 #[derive(Debug, Clone)]
@@ -172,24 +172,10 @@ impl CoreModel {
     /// keeps the per-image behaviour and the two-input contract of older runners.
     pub fn to_onnx(&self) -> cbem_export::Result<cbem_export::candle_onnx::onnx::ModelProto> {
         let mut g = GraphBuilder::new("cbem-core");
-        let dims: Vec<Dim> = vec!["N".into(), 1.into(), "H".into(), "W".into()];
-        let [left_name, right_name] = cbem_core::contract::CORE_INPUTS;
-        let left = g.input(left_name, &dims);
-        let right = g.input(right_name, &dims);
-        let no_stats = Tensor::new(&[[0f32, 1., 0.]], &Device::Cpu)?;
-        let stats_dims: Vec<Dim> = vec![1.into(), 3.into()];
-        let left_stats = g.input_with_default(STATS_INPUTS[0], &stats_dims, &no_stats)?;
-        let right_stats = g.input_with_default(STATS_INPUTS[1], &stats_dims, &no_stats)?;
-        let m = ModelConfig::SIZE_MULTIPLE;
-        g.push_scope("prep");
-        let sl = ops::emit_standardize_with(&mut g, &left, &left_stats);
-        let l = ops::emit_pad_to_multiple(&mut g, &sl, m);
-        let sr = ops::emit_standardize_with(&mut g, &right, &right_stats);
-        let r = ops::emit_pad_to_multiple(&mut g, &sr, m);
-        g.pop_scope();
+        let io = emit_inputs(&mut g)?;
         g.push_scope("feat");
-        let fls = self.feat.emit_levels(&mut g, &l)?;
-        let frs = self.feat.emit_levels(&mut g, &r)?;
+        let fls = self.feat.emit_levels(&mut g, &io.l)?;
+        let frs = self.feat.emit_levels(&mut g, &io.r)?;
         let (fl, cl) = fls[0].clone();
         let (fr, cr) = frs[0].clone();
         g.pop_scope();
@@ -225,24 +211,152 @@ impl CoreModel {
             g.pop_scope();
             f /= 2;
         }
+        self.emit_head(&mut g, &io, &d, &sigma, f)?;
+        Ok(g.finish(env!("CARGO_PKG_VERSION")))
+    }
+
+    /// The scale (input pixels per stage pixel) of the stage whose output feeds the last
+    /// refinement stage; None for a single-stage model.
+    fn last_seed_scale(&self) -> Option<usize> {
+        (!self.refine.is_empty()).then(|| ModelConfig::STAGE1_SCALE >> (self.refine.len() - 1))
+    }
+
+    /// The last refinement stage alone, seeded by `seed_disp` / `seed_sigma` ([B, 1, H, W] at
+    /// the input's resolution, input pixels) instead of the earlier stages (docs/DESIGN.md §8):
+    /// the seed is padded like the views, averaged over blocks of the previous stage's scale and
+    /// divided by it, so that the stage gets the resolution and units its predecessor would
+    /// hand it. The two-scale run feeds it the base run's answer, upsampled, for its 2x pass.
+    /// Returns (disparity, sigma) at input size as [`CoreModel::forward`] does.
+    pub fn forward_last_seeded(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        stats: [Option<(f32, f32)>; 2],
+        seed_disp: &Tensor,
+        seed_sigma: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let (Some(fp), Some(last)) = (self.last_seed_scale(), self.refine.last()) else {
+            candle_core::bail!("a seeded last stage needs a model with refinement stages")
+        };
+        let (_, _, h, w) = left.dims4()?;
+        let m = ModelConfig::SIZE_MULTIPLE;
+        let l = ops::pad_to_multiple(&ops::standardize_with(left, stats[0])?, m)?;
+        let r = ops::pad_to_multiple(&ops::standardize_with(right, stats[1])?, m)?;
+        let k = self.refine.len();
+        let fl = self.feat.forward_levels(&l)?;
+        let fr = self.feat.forward_levels(&r)?;
+        let native = |t: &Tensor| -> Result<Tensor> {
+            ops::pad_to_multiple(t, m)?.avg_pool2d((fp, fp))? * (1.0 / fp as f64)
+        };
+        let (d, sigma) = last.forward(&fl[k], &fr[k], &native(seed_disp)?, &native(seed_sigma)?)?;
+        let f = fp / 2;
+        let mut disp = ops::upsample_bilinear(&(&d * f as f64)?, f)?;
+        if let Some(full) = &self.full {
+            disp = full.forward(&disp, &l)?;
+        }
+        let sigma = (ops::upsample_bilinear(&sigma, f)? * f as f64)?;
+        Ok((
+            disp.narrow(2, 0, h)?.narrow(3, 0, w)?,
+            sigma.narrow(2, 0, h)?.narrow(3, 0, w)?,
+        ))
+    }
+
+    /// ONNX emission of [`CoreModel::forward_last_seeded`]: the core graph's inputs plus
+    /// `seed_disparity` and `seed_sigma` ([N, 1, H, W]), its outputs. None for a single-stage
+    /// model, which has no last refinement stage to seed.
+    pub fn to_onnx_last(
+        &self,
+    ) -> cbem_export::Result<Option<cbem_export::candle_onnx::onnx::ModelProto>> {
+        let (Some(fp), Some(last)) = (self.last_seed_scale(), self.refine.last()) else {
+            return Ok(None);
+        };
+        let mut g = GraphBuilder::new("cbem-core-last");
+        let io = emit_inputs(&mut g)?;
+        let [seed_d, seed_s] = cbem_core::contract::SEED_INPUTS;
+        let seed_d = g.input(seed_d, &io.dims);
+        let seed_s = g.input(seed_s, &io.dims);
+        let k = self.refine.len();
+        g.push_scope("feat");
+        let fls = self.feat.emit_levels(&mut g, &io.l)?;
+        let frs = self.feat.emit_levels(&mut g, &io.r)?;
+        g.pop_scope();
+        g.push_scope("seed");
+        let mut native = |x: &str| {
+            let p = ops::emit_pad_to_multiple(&mut g, x, ModelConfig::SIZE_MULTIPLE);
+            let k = vec![fp as i64; 2];
+            let a = vec![
+                Attr::Ints("kernel_shape", k.clone()),
+                Attr::Ints("strides", k),
+            ];
+            let pooled = g.node("AveragePool", &[&p], a);
+            g.mul_scalar(&pooled, 1.0 / fp as f32)
+        };
+        let (d0, s0) = (native(&seed_d), native(&seed_s));
+        g.pop_scope();
+        g.push_scope(&format!("stage{}", k + 1));
+        let (d, sigma) = last.emit(&mut g, &fls[k], &frs[k], &d0, &s0)?;
+        g.pop_scope();
+        self.emit_head(&mut g, &io, &d, &sigma, fp / 2)?;
+        Ok(Some(g.finish(env!("CARGO_PKG_VERSION"))))
+    }
+
+    /// The graph's tail: the last stage's (d, sigma) at 1/`f` brought to the input's size (and
+    /// through the full-resolution refinement when the model has one), as the outputs.
+    fn emit_head(
+        &self,
+        g: &mut GraphBuilder,
+        io: &GraphInputs,
+        d: &str,
+        sigma: &str,
+        f: usize,
+    ) -> cbem_export::Result<()> {
         g.push_scope("head");
-        let dc = g.mul_scalar(&d, f as f32);
-        let mut du = ops::emit_upsample_bilinear(&mut g, &dc, f);
+        let dc = g.mul_scalar(d, f as f32);
+        let mut du = ops::emit_upsample_bilinear(g, &dc, f);
         g.pop_scope();
         if let Some(fr) = &self.full {
             g.push_scope("full");
-            du = fr.emit(&mut g, &du, &l)?;
+            du = fr.emit(g, &du, &io.l)?;
             g.pop_scope();
         }
         g.push_scope("head");
-        let disp = ops::emit_crop_like(&mut g, &du, &left);
-        let su = ops::emit_upsample_bilinear(&mut g, &sigma, f);
+        let disp = ops::emit_crop_like(g, &du, &io.left);
+        let su = ops::emit_upsample_bilinear(g, sigma, f);
         let su = g.mul_scalar(&su, f as f32);
-        let sig = ops::emit_crop_like(&mut g, &su, &left);
+        let sig = ops::emit_crop_like(g, &su, &io.left);
         g.pop_scope();
         let [disp_name, sigma_name] = cbem_core::contract::CORE_OUTPUTS;
-        g.output(&disp, disp_name, &dims);
-        g.output(&sig, sigma_name, &dims);
-        Ok(g.finish(env!("CARGO_PKG_VERSION")))
+        g.output(&disp, disp_name, &io.dims);
+        g.output(&sig, sigma_name, &io.dims);
+        Ok(())
     }
+}
+
+/// The views as a core graph takes them: the raw inputs and the standardised, padded planes.
+struct GraphInputs {
+    dims: Vec<Dim>,
+    left: String,
+    l: String,
+    r: String,
+}
+
+/// The core graphs' common inputs (`left`, `right` and the optional statistics, see
+/// [`CoreModel::to_onnx`]) and their standardisation and padding.
+fn emit_inputs(g: &mut GraphBuilder) -> cbem_export::Result<GraphInputs> {
+    let dims: Vec<Dim> = vec!["N".into(), 1.into(), "H".into(), "W".into()];
+    let [left_name, right_name] = cbem_core::contract::CORE_INPUTS;
+    let left = g.input(left_name, &dims);
+    let right = g.input(right_name, &dims);
+    let no_stats = Tensor::new(&[[0f32, 1., 0.]], &Device::Cpu)?;
+    let stats_dims: Vec<Dim> = vec![1.into(), 3.into()];
+    let left_stats = g.input_with_default(STATS_INPUTS[0], &stats_dims, &no_stats)?;
+    let right_stats = g.input_with_default(STATS_INPUTS[1], &stats_dims, &no_stats)?;
+    let m = ModelConfig::SIZE_MULTIPLE;
+    g.push_scope("prep");
+    let sl = ops::emit_standardize_with(g, &left, &left_stats);
+    let l = ops::emit_pad_to_multiple(g, &sl, m);
+    let sr = ops::emit_standardize_with(g, &right, &right_stats);
+    let r = ops::emit_pad_to_multiple(g, &sr, m);
+    g.pop_scope();
+    Ok(GraphInputs { dims, left, l, r })
 }

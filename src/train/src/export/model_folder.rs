@@ -19,6 +19,7 @@ pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {
     let proto = model.to_onnx()?;
     let core = out.join(contract::files::CORE_ONNX);
     fsutil::write_atomic(&core, &cbem_export::encode(&proto))?;
+    let core_last = write_core_last(&model, out)?;
     let weights = out.join(contract::files::CORE_WEIGHTS);
     let tensors: HashMap<_, _> = named_vars(&vm)
         .into_iter()
@@ -50,6 +51,7 @@ pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {
             sha256: sha256_file(&core)?,
         },
         cbem: None,
+        core_last,
         weights: Some(FileEntry {
             file: contract::files::CORE_WEIGHTS.into(),
             sha256: sha256_file(&weights)?,
@@ -68,7 +70,28 @@ pub fn export_run(run: &Path, out: &Path, name: &str) -> Result<Manifest> {
     Ok(m)
 }
 
-/// Re-emits `core.onnx` of the model folder `dir` from its weights and the model config in its
+/// Writes `core_last.onnx` (the seeded last stage, docs/DESIGN.md §8) into `dir` when the model
+/// has refinement stages, removing a stale one otherwise; returns its manifest entry.
+fn write_core_last(model: &cbem_nn::model::CoreModel, dir: &Path) -> Result<Option<FileEntry>> {
+    let path = dir.join(contract::files::CORE_LAST_ONNX);
+    match model.to_onnx_last()? {
+        Some(proto) => {
+            fsutil::write_atomic(&path, &cbem_export::encode(&proto))?;
+            Ok(Some(FileEntry {
+                file: contract::files::CORE_LAST_ONNX.into(),
+                sha256: sha256_file(&path)?,
+            }))
+        }
+        None => {
+            if path.exists() {
+                std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
+            }
+            Ok(None)
+        }
+    }
+}
+
+/// Re-emits `core.onnx` (and `core_last.onnx`) of the model folder `dir` from its weights and the model config in its
 /// `model.json`, with this build's graph emission, and records the new checksum. The weights,
 /// `cbem.onnx` and the rest of the manifest stay as they are: a graph change that computes the
 /// same function (the parity tests) reaches shipped folders without retraining
@@ -83,6 +106,7 @@ pub fn reemit_core(dir: &Path) -> Result<Manifest> {
     let core = dir.join(&m.core.file);
     fsutil::write_atomic(&core, &cbem_export::encode(&model.to_onnx()?))?;
     m.core.sha256 = sha256_file(&core)?;
+    m.core_last = write_core_last(&model, dir)?;
     if m.provenance.is_object() {
         m.provenance["graph_emitter"] = format!("cbem {}", env!("CARGO_PKG_VERSION")).into();
     }
