@@ -127,17 +127,15 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         .unwrap();
         st_f.accumulate(&f.data, &gt.data, dmin, dmax);
         // the runner's default: both scales, fused by the score-weighted filter
-        let m = cbem_runner::post::predict(
-            &mut engine,
-            &s.left,
-            &s.right,
-            None,
-            &scales,
-            post,
-            2,
-            None,
-        )
-        .unwrap();
+        let fuse = |engine: &mut Engine, seeded: bool| {
+            engine.set_seeded_upscale(seeded).unwrap();
+            let m =
+                cbem_runner::post::predict(engine, &s.left, &s.right, None, &scales, post, 2, None)
+                    .unwrap();
+            engine.set_seeded_upscale(false).unwrap();
+            m
+        };
+        let m = fuse(&mut engine, false);
         assert_eq!(
             m.fused,
             vec![2],
@@ -146,19 +144,7 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         assert!(m.score.data.iter().all(|v| (0.0..=1.0).contains(v)));
         st_m.accumulate(&m.disp.data, &gt.data, dmin, dmax);
         // the same with the seeded last stage as the upscaled pass
-        engine.set_seeded_upscale(true).unwrap();
-        let ml = cbem_runner::post::predict(
-            &mut engine,
-            &s.left,
-            &s.right,
-            None,
-            &scales,
-            post,
-            2,
-            None,
-        )
-        .unwrap();
-        engine.set_seeded_upscale(false).unwrap();
+        let ml = fuse(&mut engine, true);
         assert_eq!(ml.fused, vec![2]);
         assert!(ml.disp.data != m.disp.data, "the seeded pass did not run");
         st_l.accumulate(&ml.disp.data, &gt.data, dmin, dmax);
