@@ -99,6 +99,24 @@ unsafe fn store<const MASKED: bool>(p: *mut f32, mk: __m256i, v: __m256, accumul
     }
 }
 
+/// Stores the first `mr` rows of an accumulator block at `c` (row stride `ldc`), as [`store`].
+#[inline(always)]
+unsafe fn store_rows<const V: usize, const MASKED: bool>(
+    acc: &[[__m256; V]],
+    c: *mut f32,
+    ldc: usize,
+    mr: usize,
+    mk: [__m256i; V],
+    accumulate: bool,
+) {
+    for (i, row) in acc.iter().enumerate().take(mr) {
+        let cr = c.add(i * ldc);
+        for (j, v) in row.iter().enumerate() {
+            store::<MASKED>(cr.add(8 * j), mk[j], *v, accumulate);
+        }
+    }
+}
+
 /// One `M x 8V` block over the full depth; with `MASKED`, loads of B stay inside its rows.
 #[allow(clippy::too_many_arguments)]
 #[inline]
@@ -130,12 +148,7 @@ unsafe fn block<const M: usize, const V: usize, const MASKED: bool, R: BRows>(
         }
         ap = ap.add(M);
     }
-    for (i, row) in acc.iter().enumerate().take(mr) {
-        let cr = c.add(i * ldc);
-        for (j, v) in row.iter().enumerate() {
-            store::<MASKED>(cr.add(8 * j), mk[j], *v, accumulate);
-        }
-    }
+    store_rows::<V, MASKED>(&acc, c, ldc, mr, mk, accumulate);
 }
 
 /// [`super::dispatch::gemm_at`] on AVX2.
@@ -207,12 +220,7 @@ unsafe fn block_at<const MASKED: bool>(
         }
         bp = bp.add(ldb);
     }
-    for (i, row) in acc.iter().enumerate().take(mr) {
-        let cr = c.add(i * ldc);
-        for (j, v) in row.iter().enumerate() {
-            store::<MASKED>(cr.add(8 * j), mk[j], *v, accumulate);
-        }
-    }
+    store_rows::<2, MASKED>(&acc, c, ldc, mr, mk, accumulate);
 }
 
 /// Lane masks (all bits set = active) for the first `nc` columns of `V` vectors.

@@ -105,18 +105,7 @@ unsafe fn block<const M: usize, const V: usize, R: BRows>(
         }
         ap = ap.add(M);
     }
-    for (i, row) in acc.iter().enumerate().take(mr) {
-        let cr = c.add(i * ldc);
-        for (j, v) in row.iter().enumerate() {
-            let p = cr.add(16 * j);
-            let v = if accumulate {
-                _mm512_add_ps(*v, _mm512_maskz_loadu_ps(mk[j], p))
-            } else {
-                *v
-            };
-            _mm512_mask_storeu_ps(p, mk[j], v);
-        }
-    }
+    store_rows(&acc, c, ldc, mr, mk, accumulate);
 }
 
 /// [`super::dispatch::gemm_at`] on AVX-512.
@@ -183,6 +172,21 @@ unsafe fn block_at(
         }
         bp = bp.add(ldb);
     }
+    store_rows(&acc, c, ldc, mr, mk, accumulate);
+}
+
+/// Stores the first `mr` rows of an accumulator block at `c` (row stride `ldc`), added to what
+/// is there when `accumulate`, only the lanes of `mk`.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn store_rows<const V: usize>(
+    acc: &[[__m512; V]],
+    c: *mut f32,
+    ldc: usize,
+    mr: usize,
+    mk: [__mmask16; V],
+    accumulate: bool,
+) {
     for (i, row) in acc.iter().enumerate().take(mr) {
         let cr = c.add(i * ldc);
         for (j, v) in row.iter().enumerate() {
