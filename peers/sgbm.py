@@ -23,7 +23,9 @@ Methods:
 SGBM cannot search the dmax columns at each side of the image and leaves them unmatched; --pad
 replicate-pads the images by dmax columns so those pixels are matched too (fairer on small tiles).
 --save-dir D writes D/sgbm/<name>_LEFT_DSP.tif and D/sgbm_wls/<name>_LEFT_DSP.tif (float32, -999
-where unmatched, before hole filling).
+where unmatched, before hole filling) and the filled maps under D/sgbm_filled/ and D/sgbm_wls_filled/,
+which `target/release/cbem baseline --data DIR --pred D/sgbm_filled --dmax 64` scores with the
+runner's own metrics (small tall objects included).
 """
 import argparse
 import glob
@@ -204,6 +206,9 @@ def main():
                 od = os.path.join(args.save_dir, m)
                 os.makedirs(od, exist_ok=True)
                 tifffile.imwrite(os.path.join(od, os.path.basename(gp)), d.astype(np.float32))
+                # and hole-filled, as the "filled" metrics see it (`cbem baseline --pred` reads it)
+                os.makedirs(od + "_filled", exist_ok=True)
+                tifffile.imwrite(os.path.join(od + "_filled", os.path.basename(gp)), f.astype(np.float32))
         pairs += 1
 
     res = {"pairs": pairs, "dmax": dmax, "pad": bool(args.pad), "data": os.path.abspath(args.data),

@@ -75,14 +75,17 @@ fn new_layers_match_onnxruntime() {
     let sp = Tensor::rand(0.01f32, 3., (2, 1, 4, 6), &dev).unwrap();
     let s = Tensor::new(&[0.3f32], &dev).unwrap();
     let eps = Tensor::new(&[-0.2f32], &dev).unwrap();
-    let want = ops::refine_hypotheses(&dp, &sp, &s, &eps, 6, 8.0).unwrap();
-    check_layer(
-        env,
-        "refine_hypotheses",
-        &[("d", &dp), ("sigma", &sp), ("s", &s), ("eps", &eps)],
-        &want,
-        |g, n| ops::emit_refine_hypotheses(g, &n[0], &n[1], &n[2], &n[3], 6, 8.0),
-    );
+    // (pool 1 and 2: the neighbourhood spread of the range, with its edge handling)
+    for pool in [0, 1, 2] {
+        let want = ops::refine_hypotheses(&dp, &sp, &s, &eps, 6, 8.0, pool).unwrap();
+        check_layer(
+            env,
+            &format!("refine_hypotheses pool {pool}"),
+            &[("d", &dp), ("sigma", &sp), ("s", &s), ("eps", &eps)],
+            &want,
+            |g, n| ops::emit_refine_hypotheses(g, &n[0], &n[1], &n[2], &n[3], 6, 8.0, pool),
+        );
+    }
 
     // soft-argmin over per-pixel hypotheses
     let cost = Tensor::randn(0f32, 3., (2, 6, 5, 7), &dev).unwrap();
@@ -133,6 +136,7 @@ fn new_layers_match_onnxruntime() {
         concat_channels: 2,
         agg_channels: 4,
         hourglasses: 1,
+        range_pool: 0,
     };
     let agg = RefineAggregation::new(vb.pp("agg2"), 9, &rc).unwrap();
     seeded_init(&vm, 4).unwrap();
@@ -285,5 +289,58 @@ fn exported_last_stage_matches_candle_and_follows_its_seed() {
             .unwrap();
         let (_, mean) = abs_diff(&flat(&md), &flat(&cd));
         assert!(mean > 0.1, "{w}x{h}: the seed barely matters ({mean})");
+    }
+}
+
+/// The cascade with range pooling in both refinement stages (docs/DESIGN.md §3): the exported
+/// graph matches candle to the cascade tolerance, and the pooling changes the disparity of the
+/// same weights (else the test is vacuous).
+#[test]
+fn exported_cascade_with_range_pooling_matches_candle() {
+    use cbem_train::config::TrainConfig;
+    use cbem_train::core_training::{build_model, RunConfig};
+    let tmp = tempfile::tempdir().unwrap();
+    let env = cbem_tests::ort_env();
+    let dev = Device::Cpu;
+    let (l, r) = textured_pair(96, 64, 5.0);
+    let mut plain = None;
+    for pool in [0usize, 1] {
+        let mut model_cfg = ModelConfig::preset("tiny3").unwrap();
+        for st in &mut model_cfg.refine {
+            st.range_pool = pool;
+        }
+        let rc = RunConfig {
+            model: model_cfg,
+            train: TrainConfig::preset("tiny3").unwrap(),
+            data: "none".into(),
+            format: "us3d".into(),
+        };
+        let (vm, _) = build_model(&rc.model).unwrap();
+        seeded_init(&vm, 12).unwrap();
+        let run = tmp.path().join(format!("run{pool}"));
+        let out = tmp.path().join(format!("model{pool}"));
+        cbem_tests::write_run(&run, &rc, &vm).unwrap();
+        cbem_train::export::export_run(&run, &out, "tiny3-pool").unwrap();
+        let (back, _, model) = load_run(&run).unwrap();
+        assert_eq!(back.model.refine[1].range_pool, pool, "config round trip");
+        let o = model
+            .forward(
+                &plane_tensor(&l, &dev).unwrap(),
+                &plane_tensor(&r, &dev).unwrap(),
+            )
+            .unwrap();
+        let cd = tensor_plane(&o.disp).unwrap().data;
+        let mut engine = Engine::load(env, &out, 2).unwrap();
+        let (od, _) = engine.run(&l, &r).unwrap();
+        let (dmax, dmean) = abs_diff(&cd, &od.data);
+        eprintln!("cascade, range pool {pool}: disparity max {dmax:.2e} mean {dmean:.2e}");
+        assert!(dmax <= CASCADE_TOL, "pool {pool}: max abs diff {dmax}");
+        match &plain {
+            None => plain = Some(cd),
+            Some(p) => {
+                let (moved, _) = abs_diff(p, &cd);
+                assert!(moved > 1e-2, "range pooling changed nothing ({moved})");
+            }
+        }
     }
 }

@@ -47,6 +47,9 @@ pub struct EvalSummary {
     pub mean_per_image_bad1: f64,
     /// Pooled over each image's highest 5 % of valid ground-truth disparities.
     pub highest: cbem_core::metrics::DispStats,
+    /// Pooled over the pixels more than [`cbem_core::metrics::raised::RAISED_PX`] above their
+    /// local ground: small tall objects, in either parallax direction.
+    pub raised: cbem_core::metrics::DispStats,
     /// Session creation time in milliseconds.
     pub load_ms: f64,
     /// The post-filter applied to every disparity (None: none).
@@ -66,7 +69,7 @@ impl EvalSummary {
     /// The human-readable report.
     pub fn text(&self) -> String {
         format!(
-            "{} pair(s) from {} ({}), range [{}, {}), model {}, {}, {}\n{}mean/image bad1 {:.2} %\nhighest 5 % of each image: EPE {:.3}, D1 {:.2} %, bad1 {:.2} %\ntime: load {:.1} ms, {:.1} ms per pair, {:.2} Mpx/s, {} thread(s)\n",
+            "{} pair(s) from {} ({}), range [{}, {}), model {}, {}, {}\n{}mean/image bad1 {:.2} %\nhighest 5 % of each image: EPE {:.3}, D1 {:.2} %, bad1 {:.2} %\n{}\ntime: load {:.1} ms, {:.1} ms per pair, {:.2} Mpx/s, {} thread(s)\n",
             self.pairs,
             self.data.display(),
             self.format,
@@ -80,10 +83,32 @@ impl EvalSummary {
             self.highest.epe(),
             100.0 * self.highest.d1(),
             100.0 * self.highest.bad1(),
+            self.raised_line(),
             self.load_ms,
             self.ms_per_pair,
             self.mpx_per_s,
             self.threads
+        )
+    }
+}
+
+impl EvalSummary {
+    fn raised_line(&self) -> String {
+        let r = &self.raised;
+        let what = format!(
+            "more than {} px above the local ground",
+            cbem_core::metrics::raised::RAISED_PX
+        );
+        if r.count == 0 {
+            return format!("{what}: no pixels");
+        }
+        let share = r.count as f64 / self.metrics.pooled.count.max(1) as f64;
+        format!(
+            "{what} ({:.2} % of the pixels): EPE {:.3}, D1 {:.2} %, bad1 {:.2} %",
+            100.0 * share,
+            r.epe(),
+            100.0 * r.d1(),
+            100.0 * r.bad1()
         )
     }
 }

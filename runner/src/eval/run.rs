@@ -11,6 +11,7 @@ use crate::preview;
 use cbem_core::contract::sanitize;
 use cbem_core::dataset::{list_pairs, load_sample, Format, PairPaths};
 use cbem_core::io::tiff::write_disparity_tiff;
+use cbem_core::metrics::raised::RAISED_PX;
 use cbem_core::metrics::{auroc, sparsification, DispStats, EvalReport};
 use cbem_core::plane::Plane;
 use cbem_core::sys::ms_since;
@@ -65,6 +66,8 @@ struct Gathered {
     fused_pairs: usize,
     /// Pooled over each image's highest 5 % of valid ground-truth pixels.
     highest: DispStats,
+    /// Pooled over the pixels far above their local ground.
+    raised: DispStats,
 }
 
 /// The per-run constants of the pair loop.
@@ -143,6 +146,7 @@ pub fn eval(job: &EvalJob, ort_lib: Option<&Path>, threads: usize) -> Result<Eva
         mean_per_image_bad1: mean_finite(g.metrics.per_image.iter().map(|(_, s)| s.bad1())),
         metrics: g.metrics,
         highest: g.highest,
+        raised: g.raised,
         load_ms,
         post_filter: post.active(),
         scales: scales.clone(),
@@ -185,6 +189,9 @@ fn evaluate_pair(ctx: &Ctx, engine: &mut Engine, pair: &PairPaths, g: &mut Gathe
     g.metrics.push(sample.name.clone(), stats);
     g.highest
         .accumulate_highest(&disp.data, &gt.data, dmin, dmax, HIGHEST_FRACTION);
+    g.raised.accumulate_raised(
+        &disp.data, &gt.data, gt.width, gt.height, dmin, dmax, RAISED_PX,
+    );
     if ctx.job.report.is_some() {
         g.per_image_score.push(ScoreQuality {
             name: sample.name.clone(),

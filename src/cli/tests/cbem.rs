@@ -316,3 +316,71 @@ fn kill_9_at_any_moment_then_resume_ends_where_an_uninterrupted_run_ends() {
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
+
+/// `cbem baseline --pred` scores saved disparities: the ground truth itself scores 0, a missing
+/// prediction is one line naming the pair, and a prediction of another size is refused.
+#[test]
+fn baseline_scores_saved_predictions_and_refuses_missing_ones() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data);
+    let pred = tmp.path().join("pred");
+    std::fs::create_dir(&pred).unwrap();
+    let gts: Vec<_> = std::fs::read_dir(&data)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| s(p).ends_with("_LEFT_DSP.tif"))
+        .collect();
+    assert_eq!(gts.len(), 2);
+    std::fs::copy(&gts[0], pred.join(gts[0].file_name().unwrap())).unwrap();
+    let o = cbem(&["baseline", "--data", s(&data), "--pred", s(&pred)]);
+    assert_fails(&o, "no prediction for pair");
+    std::fs::copy(&gts[1], pred.join(gts[1].file_name().unwrap())).unwrap();
+    let o = cbem(&["baseline", "--data", s(&data), "--pred", s(&pred), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let pooled = &doc["metrics"]["pooled"];
+    assert!(pooled["count"].as_u64().unwrap() > 1000, "{pooled}");
+    assert_eq!(pooled["abs_err_sum"].as_f64().unwrap(), 0.0, "{pooled}");
+    // the constant baseline on the same data is not 0: the scoring looks at the values
+    let o = cbem(&["baseline", "--data", s(&data), "--json"]);
+    let doc: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(doc["metrics"]["pooled"]["abs_err_sum"].as_f64().unwrap() > 1.0);
+}
+
+/// Tree overrides of `cbem synth` are checked before anything is written.
+#[test]
+fn synth_refuses_bad_tree_spans() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("s");
+    for bad in [
+        ["--tree-height", "25,12"],
+        ["--tree-radius", "x,2"],
+        ["--tree-density", "1.5"],
+    ] {
+        let mut args = vec!["synth", "--out", s(&out), "--pairs", "1", "--size", "64"];
+        args.extend_from_slice(&bad);
+        let o = cbem(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{bad:?}: {err}");
+        assert!(!err.contains("panicked"), "{bad:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{bad:?}: {err}");
+        assert!(!out.exists(), "{bad:?} wrote {}", out.display());
+    }
+}
+
+/// Help printed into a pipe that closes early (`cbem --help | head -1`) ends without a panic.
+#[test]
+fn help_into_a_closed_pipe_does_not_panic() {
+    use std::process::Stdio;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cbem"))
+        .args(["train", "--help"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take()); // the reader goes away before the first byte
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+}

@@ -10,11 +10,11 @@ use std::process::ExitCode;
 pub fn clap_exit(e: clap::Error, bin: &str) -> ExitCode {
     match e.kind() {
         ErrorKind::DisplayHelp | ErrorKind::DisplayVersion => {
-            print!("{}", e.render());
+            print_quietly(&e);
             ExitCode::SUCCESS
         }
         ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => {
-            print!("{}", e.render());
+            print_quietly(&e);
             ExitCode::FAILURE
         }
         _ => {
@@ -22,6 +22,12 @@ pub fn clap_exit(e: clap::Error, bin: &str) -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// Help text on stdout; a closed pipe (`cbem --help | head`) is no error worth a panic.
+fn print_quietly(e: &clap::Error) {
+    use std::io::Write;
+    let _ = write!(std::io::stdout(), "{}", e.render());
 }
 
 /// One line from clap's error kind and context (the same words as clap's own first paragraph).

@@ -63,6 +63,15 @@ pub struct RefineConfig {
     pub agg_channels: usize,
     /// Number of 3-D hourglasses in the aggregation.
     pub hourglasses: usize,
+    /// Radius of the neighbourhood over which the stage's range takes the previous estimate's
+    /// minimum and maximum (docs/DESIGN.md §3); 0, the default, keeps each pixel's own range.
+    /// Absent in older configuration files and not written when 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub range_pool: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 impl RefineConfig {
@@ -81,6 +90,7 @@ impl RefineConfig {
             concat_channels,
             agg_channels,
             hourglasses,
+            range_pool: 0,
         }
     }
 }

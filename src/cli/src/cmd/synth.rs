@@ -28,6 +28,35 @@ pub struct SynthArgs {
     /// Largest |disparity| in pixels.
     #[arg(long)]
     max_disp: Option<f32>,
+    /// Tree heights in metres, MIN,MAX (default: the domain's). Tall, narrow crowns are what a
+    /// coarse-to-fine cascade loses (docs/DESIGN.md §6.3).
+    #[arg(long, value_parser = parse_span, value_name = "MIN,MAX")]
+    tree_height: Option<(f32, f32)>,
+    /// Tree crown radii in metres, MIN,MAX (default: the domain's).
+    #[arg(long, value_parser = parse_span, value_name = "MIN,MAX")]
+    tree_radius: Option<(f32, f32)>,
+    /// Expected fraction of the ground covered by crowns (default: the domain's).
+    #[arg(long)]
+    tree_density: Option<f32>,
+}
+
+/// Parses "MIN,MAX" into a non-empty span of finite, non-negative numbers.
+fn parse_span(s: &str) -> std::result::Result<(f32, f32), String> {
+    let (a, b) = s
+        .split_once(',')
+        .ok_or_else(|| format!("expected MIN,MAX, got {s:?}"))?;
+    let a: f32 = a
+        .trim()
+        .parse()
+        .map_err(|_| format!("not a number: {a:?}"))?;
+    let b: f32 = b
+        .trim()
+        .parse()
+        .map_err(|_| format!("not a number: {b:?}"))?;
+    if !(a.is_finite() && b.is_finite() && 0.0 <= a && a <= b) {
+        return Err(format!("need 0 <= MIN <= MAX, got {s:?}"));
+    }
+    Ok((a, b))
 }
 
 /// Runs `cbem synth`.
@@ -37,6 +66,18 @@ pub fn run(a: SynthArgs) -> Result<()> {
     cfg.size = a.size;
     if let Some(m) = a.max_disp {
         cfg.max_abs_disp = m;
+    }
+    if let Some(h) = a.tree_height {
+        cfg.tree_height = h;
+    }
+    if let Some(r) = a.tree_radius {
+        cfg.tree_radius = r;
+    }
+    if let Some(d) = a.tree_density {
+        if !(0.0..=1.0).contains(&d) {
+            bail!("tree density must lie in [0, 1], got {d}");
+        }
+        cfg.tree_density = d;
     }
     if a.pairs == 0 || a.size < 32 {
         bail!("need --pairs >= 1 and --size >= 32");

@@ -2,7 +2,7 @@
 
 use crate::cmd::schedule::{Fields, ScheduleArgs};
 use crate::values::{CbemPresetArg, FormatArg, PresetArg, StageArg};
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use cbem_core::dataset::list_pairs;
 use cbem_nn::cbem::CbemConfig;
 use cbem_nn::config::ModelConfig;
@@ -43,6 +43,10 @@ pub struct TrainArgs {
     /// only; with --init from a core without it, the refinement starts as the identity).
     #[arg(long)]
     full_refine: Option<usize>,
+    /// Radius per refinement stage (coarse to fine, e.g. 0,1) of the neighbourhood whose
+    /// minimum and maximum widen the stage's search range (a new run only; docs/DESIGN.md §3).
+    #[arg(long, value_delimiter = ',', value_name = "R2,R3")]
+    range_pool: Option<Vec<usize>>,
     /// Override the smoothness weight of the unsupervised loss.
     #[arg(long)]
     w_smooth: Option<f32>,
@@ -116,6 +120,18 @@ fn run_config(a: &TrainArgs) -> Result<RunConfig> {
             model.dmax = d;
         }
         let mut train = TrainConfig::preset(a.preset.name())?;
+        if let Some(r) = &a.range_pool {
+            if r.len() != model.refine.len() {
+                bail!(
+                    "range pool needs {} value(s), one per refinement stage, got {}",
+                    model.refine.len(),
+                    r.len()
+                );
+            }
+            for (st, &k) in model.refine.iter_mut().zip(r) {
+                st.range_pool = k;
+            }
+        }
         if a.full_refine.is_some() {
             model.full_refine = a.full_refine;
             // the refined output is one more stage

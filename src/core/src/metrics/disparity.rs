@@ -78,6 +78,31 @@ impl DispStats {
         self.accumulate(&p, &g, dmin, dmax);
     }
 
+    /// [`DispStats::accumulate`] over the pixels of a `w` x `h` image whose ground truth stands
+    /// more than `above` px over its local ground ([`super::raised::height_above_ground`]):
+    /// the small tall objects (crowns, masts) whatever the sign of the pair's parallax.
+    #[allow(clippy::too_many_arguments)] // the image, its size, the range and the threshold
+    pub fn accumulate_raised(
+        &mut self,
+        pred: &[f32],
+        gt: &[f32],
+        w: usize,
+        h: usize,
+        dmin: f32,
+        dmax: f32,
+        above: f32,
+    ) {
+        let lift = super::raised::height_above_ground(gt, w, h, dmin, dmax);
+        let (p, g): (Vec<f32>, Vec<f32>) = pred
+            .iter()
+            .zip(gt)
+            .zip(&lift)
+            .filter(|&(_, &l)| l > above)
+            .map(|((&p, &g), _)| (p, g))
+            .unzip();
+        self.accumulate(&p, &g, dmin, dmax);
+    }
+
     /// Adds another set of sums (pooling over images).
     pub fn merge(&mut self, other: &DispStats) {
         self.count += other.count;

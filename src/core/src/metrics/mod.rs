@@ -5,6 +5,7 @@
 pub mod disparity;
 pub mod median;
 pub mod pixel;
+pub mod raised;
 pub mod score;
 
 pub use disparity::{DispStats, EvalReport};

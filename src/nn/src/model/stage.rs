@@ -76,6 +76,7 @@ impl RefineStage {
             &self.eps,
             self.rc.hypotheses,
             self.lim,
+            self.rc.range_pool,
         )?;
         let v = self.volume(fl, fr, &hyps)?;
         let cost = self.agg.forward(&v)?;
@@ -94,7 +95,16 @@ impl RefineStage {
         let s = g.weight_tensor(&format!("{}.s", self.path), &self.s)?;
         let eps = g.weight_tensor(&format!("{}.eps", self.path), &self.eps)?;
         let n = self.rc.hypotheses;
-        let hyps = ops::emit_refine_hypotheses(g, d_prev, sigma_prev, &s, &eps, n, self.lim);
+        let hyps = ops::emit_refine_hypotheses(
+            g,
+            d_prev,
+            sigma_prev,
+            &s,
+            &eps,
+            n,
+            self.lim,
+            self.rc.range_pool,
+        );
         let cg = self.rc.gwc_channels;
         let cc = self.rc.concat_channels;
         // one set of taps for both right feature maps: no concat of the sources, no slices

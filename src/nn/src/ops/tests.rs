@@ -390,7 +390,7 @@ fn hypotheses_are_ordered_inside_the_range_and_differentiable_in_s_and_eps() {
     let n = 6;
     let lim = 8.0f32;
     let zero = Tensor::new(&[0f64], &dev).unwrap();
-    let h = refine_hypotheses(&d, &sigma, &zero, &zero, n, lim).unwrap();
+    let h = refine_hypotheses(&d, &sigma, &zero, &zero, n, lim, 0).unwrap();
     assert_eq!(h.dims(), &[1, n, 4, 4]);
     let v: Vec<f64> = h.flatten_all().unwrap().to_vec1().unwrap();
     for p in 0..16 {
@@ -403,7 +403,7 @@ fn hypotheses_are_ordered_inside_the_range_and_differentiable_in_s_and_eps() {
     let s0 = Tensor::new(&[0.2f64], &dev).unwrap();
     let e0 = Tensor::new(&[0.1f64], &dev).unwrap();
     let f = |s: &Tensor, e: &Tensor| {
-        refine_hypotheses(&d, &sigma, s, e, n, lim)
+        refine_hypotheses(&d, &sigma, s, e, n, lim, 0)
             .unwrap()
             .mul(&target)
             .unwrap()
@@ -416,4 +416,43 @@ fn hypotheses_are_ordered_inside_the_range_and_differentiable_in_s_and_eps() {
     let g = f(sv.as_tensor(), &e0).backward().unwrap();
     let gs = g.get(&sv).unwrap().to_vec1::<f64>().unwrap()[0];
     assert!(gs.abs() > 1e-3, "{gs}");
+}
+
+#[test]
+fn pooled_hypotheses_cover_the_neighbours_ranges() {
+    // one tall pixel in a flat field: with pool 1 its neighbours' ranges reach up to it, the
+    // pixels two coarse pixels away keep their own range
+    let dev = Device::Cpu;
+    let mut dv = vec![0f64; 25];
+    dv[12] = 6.0;
+    let d = Tensor::from_vec(dv, (1, 1, 5, 5), &dev).unwrap();
+    let sigma = Tensor::full(0.5f64, (1, 1, 5, 5), &dev).unwrap();
+    let zero = Tensor::new(&[0f64], &dev).unwrap();
+    let n = 4;
+    let own = refine_hypotheses(&d, &sigma, &zero, &zero, n, 32.0, 0).unwrap();
+    let pooled = refine_hypotheses(&d, &sigma, &zero, &zero, n, 32.0, 1).unwrap();
+    let top = |h: &Tensor, y: usize, x: usize| -> f64 {
+        h.narrow(1, n - 1, 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap()[y * 10 + x]
+    };
+    let bottom = |h: &Tensor, y: usize, x: usize| -> f64 {
+        h.narrow(1, 0, 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap()[y * 10 + x]
+    };
+    // fine pixel (4, 3) interpolates coarse rows 1-2 and columns 1-2: the tall pixel and three
+    // neighbours, all of which reach its height once pooled
+    assert!(top(&own, 4, 3) < 4.0, "{}", top(&own, 4, 3));
+    assert!(top(&pooled, 4, 3) >= 12.0, "{}", top(&pooled, 4, 3));
+    // the tall pixel's own range now also reaches down to the ground
+    assert!(bottom(&pooled, 5, 5) <= 1.0, "{}", bottom(&pooled, 5, 5));
+    // fine pixel (0, 0) (coarse (0, 0)) is two coarse pixels away: unchanged
+    assert_eq!(top(&own, 0, 0), top(&pooled, 0, 0));
 }

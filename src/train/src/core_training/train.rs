@@ -94,6 +94,10 @@ fn init_weights(rc: &RunConfig, vm: &VarMap) -> Result<()> {
     if imodel.full_refine.is_none() {
         base.full_refine = None;
     }
+    // The range pooling has no weights: a core may be trained further with another one.
+    for (b, i) in base.refine.iter_mut().zip(&imodel.refine) {
+        b.range_pool = i.range_pool;
+    }
     if imodel != base {
         return Err(Error::InitMismatch { run: init.clone() });
     }
