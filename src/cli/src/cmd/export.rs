@@ -1,8 +1,10 @@
 //! `cbem export`: a trained run folder -> a model folder.
 
-use anyhow::Result;
+use anyhow::{bail, Result};
+use cbem_train::cbem_training::CbemRunConfig;
 use cbem_train::core_training::RunConfig;
 use cbem_train::export::export_run;
+use cbem_train::run::RunFolder;
 use clap::Args;
 use std::path::PathBuf;
 
@@ -22,7 +24,16 @@ pub struct ExportArgs {
 
 /// Runs `cbem export`.
 pub fn run(a: ExportArgs) -> Result<()> {
-    let rc = RunConfig::load(&a.run)?;
+    let rc = match RunConfig::load(&a.run) {
+        Ok(rc) => rc,
+        // a CBEM run joins the model folder of its core instead of making one
+        Err(_) if RunFolder::new(&a.run).config::<CbemRunConfig>().is_ok() => bail!(
+            "{} is a CBEM run: add it to its core's model folder with `cbem export-cbem --run {} --core-model DIR`",
+            a.run.display(),
+            a.run.display()
+        ),
+        Err(e) => return Err(e.into()),
+    };
     let name = a.name.unwrap_or(rc.model.preset.clone());
     let m = export_run(&a.run, &a.out, &name)?;
     println!(
