@@ -149,6 +149,29 @@ fn export_of_a_missing_run_or_to_an_unwritable_place_fails_cleanly() {
     std::fs::write(&file, b"x").unwrap();
     let o = cbem(&["export", "--run", s(&run), "--out", s(&file.join("model"))]);
     assert_fails(&o, "file");
+    // a CBEM run is not a core run: the error names the command that takes it
+    let crun = tmp.path().join("cbem");
+    let o = cbem(&[
+        "train-cbem",
+        "--core",
+        s(&run),
+        "--labelled",
+        s(&data),
+        "--preset",
+        "tiny",
+        "--steps",
+        "2",
+        "--crop",
+        "32",
+        "--batch",
+        "1",
+        "--out",
+        s(&crun),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = cbem(&["export", "--run", s(&crun), "--out", s(&out)]);
+    assert_fails(&o, "export-cbem");
+    assert!(!out.exists());
 }
 
 #[test]
