@@ -182,27 +182,36 @@ fn exported_cascade_matches_candle_on_two_sizes() {
     }
 }
 
+/// A run configuration of the tiny cascade's schedule around `model` and its weights, seeded.
+fn seeded_tiny3_run(
+    model: ModelConfig,
+    seed: u64,
+) -> (cbem_train::core_training::RunConfig, candle_nn::VarMap) {
+    use cbem_train::config::TrainConfig;
+    use cbem_train::core_training::{build_model, RunConfig};
+    let rc = RunConfig {
+        model,
+        train: TrainConfig::preset("tiny3").unwrap(),
+        data: "none".into(),
+        format: "us3d".into(),
+    };
+    let (vm, _) = build_model(&rc.model).unwrap();
+    seeded_init(&vm, seed).unwrap();
+    (rc, vm)
+}
+
 /// The full-resolution refinement on top of the tiny cascade, with its zero-initialised head set to
 /// random weights so that it changes the output: the exported graph must still match candle to
 /// the cascade tolerance, and the refinement must move the disparity (else the test is vacuous).
 #[test]
 fn exported_cascade_with_full_refinement_matches_candle() {
     use cbem_nn::init::named_vars;
-    use cbem_train::config::TrainConfig;
-    use cbem_train::core_training::{build_model, RunConfig};
     let tmp = tempfile::tempdir().unwrap();
     let run = tmp.path().join("run");
     let out = tmp.path().join("model");
     let mut model_cfg = ModelConfig::preset("tiny3").unwrap();
     model_cfg.full_refine = Some(8);
-    let rc = RunConfig {
-        model: model_cfg,
-        train: TrainConfig::preset("tiny3").unwrap(),
-        data: "none".into(),
-        format: "us3d".into(),
-    };
-    let (vm, _) = build_model(&rc.model).unwrap();
-    seeded_init(&vm, 7).unwrap();
+    let (rc, vm) = seeded_tiny3_run(model_cfg, 7);
     let vars: std::collections::HashMap<_, _> = named_vars(&vm).into_iter().collect();
     let head = &vars["full.head.weight"];
     let zero: f32 = head
@@ -297,8 +306,6 @@ fn exported_last_stage_matches_candle_and_follows_its_seed() {
 /// same weights (else the test is vacuous).
 #[test]
 fn exported_cascade_with_range_pooling_matches_candle() {
-    use cbem_train::config::TrainConfig;
-    use cbem_train::core_training::{build_model, RunConfig};
     let tmp = tempfile::tempdir().unwrap();
     let env = cbem_tests::ort_env();
     let dev = Device::Cpu;
@@ -309,14 +316,7 @@ fn exported_cascade_with_range_pooling_matches_candle() {
         for st in &mut model_cfg.refine {
             st.range_pool = pool;
         }
-        let rc = RunConfig {
-            model: model_cfg,
-            train: TrainConfig::preset("tiny3").unwrap(),
-            data: "none".into(),
-            format: "us3d".into(),
-        };
-        let (vm, _) = build_model(&rc.model).unwrap();
-        seeded_init(&vm, 12).unwrap();
+        let (rc, vm) = seeded_tiny3_run(model_cfg, 12);
         let run = tmp.path().join(format!("run{pool}"));
         let out = tmp.path().join(format!("model{pool}"));
         cbem_tests::write_run(&run, &rc, &vm).unwrap();

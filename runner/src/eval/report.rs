@@ -90,9 +90,8 @@ impl EvalSummary {
             self.threads
         )
     }
-}
 
-impl EvalSummary {
+    /// The small-tall-objects line of [`EvalSummary::text`].
     fn raised_line(&self) -> String {
         let r = &self.raised;
         let what = format!(

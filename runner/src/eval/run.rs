@@ -47,9 +47,7 @@ pub struct EvalJob {
     pub lr_baseline: bool,
 }
 
-/// The share of each image's pixels, highest ground truth first, that the `highest` metrics
-/// cover (the hardening of small tall objects is measured there).
-pub const HIGHEST_FRACTION: f64 = 0.05;
+use cbem_core::metrics::disparity::HIGHEST_FRACTION;
 
 /// Everything gathered over the pairs.
 #[derive(Default)]

@@ -4,16 +4,14 @@
 
 use crate::values::FormatArg;
 use anyhow::{bail, Context, Result};
+use cbem_core::contract::INVALID_DISP;
 use cbem_core::dataset::{list_pairs, load_sample};
 use cbem_core::io::read_disparity;
+use cbem_core::metrics::disparity::HIGHEST_FRACTION;
 use cbem_core::metrics::raised::RAISED_PX;
 use cbem_core::metrics::{DispStats, EvalReport};
 use clap::Args;
 use std::path::{Path, PathBuf};
-
-/// The share of each image's highest ground truth that the "highest" figures cover, as in
-/// `cbem-run eval`.
-const HIGHEST_FRACTION: f64 = 0.05;
 
 /// Arguments of `cbem baseline`.
 #[derive(Debug, Args)]
@@ -32,7 +30,7 @@ pub struct BaselineArgs {
     dmax: f32,
     /// Score the predictions in this folder instead of a constant: one float32 disparity per
     /// pair, named `<pair>.tif` (as `cbem-run eval --out-dir` writes them) or
-    /// `<pair>_LEFT_DSP.tif`; -999 and non-finite values count as errors.
+    /// `<pair>_LEFT_DSP.tif`; -999 and non-finite values count as errors of the range's width.
     #[arg(long, value_name = "DIR")]
     pred: Option<PathBuf>,
     /// Print JSON.
@@ -68,7 +66,7 @@ pub fn run(a: BaselineArgs) -> Result<()> {
                 let d = read_disparity(&f)?;
                 if (d.width, d.height) != (gt.width, gt.height) {
                     bail!(
-                        "{}: {}x{}, its ground truth {}x{}",
+                        "{}: prediction {}x{}, ground truth {}x{}",
                         f.display(),
                         d.width,
                         d.height,
@@ -76,7 +74,9 @@ pub fn run(a: BaselineArgs) -> Result<()> {
                         gt.height
                     );
                 }
-                d.data
+                // the no-answer marker is a failure with the capped error, as NaN is
+                let nan = |v: f32| if v == INVALID_DISP { f32::NAN } else { v };
+                d.data.into_iter().map(nan).collect()
             }
         };
         let mut st = DispStats::default();

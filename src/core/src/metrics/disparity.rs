@@ -4,6 +4,10 @@
 use super::pixel::{cap, gt_valid, pixel_error};
 use serde::Serialize;
 
+/// The share of each image's pixels, highest ground truth first, that the "highest" figures of
+/// `cbem-run eval` and `cbem baseline` cover.
+pub const HIGHEST_FRACTION: f64 = 0.05;
+
 /// Running sums for EPE, D1 and bad1 over valid pixels.
 #[derive(Default, Clone, Copy, Debug, Serialize, PartialEq)]
 pub struct DispStats {
