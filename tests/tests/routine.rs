@@ -11,7 +11,7 @@ use cbem_train::cbem_training::{CbemRunConfig, CbemTrainConfig};
 use cbem_train::config::TrainConfig;
 use cbem_train::core_training::RunConfig;
 use cbem_train::finetune::{finetune, FinetuneConfig, FinetuneOptions, FinetuneRunConfig};
-use cbem_train::routine::{run, Routine, Stage};
+use cbem_train::routine::{run, stage_times, Routine, Stage, ROUTINE_TIMES};
 use std::path::Path;
 
 fn data(dir: &Path, dom: &str, seed: u64, pairs: usize) {
@@ -62,6 +62,7 @@ fn routine_runs_skips_finished_steps_and_exports_the_finetuned_core_with_cbem() 
     let r = Routine {
         out: out.clone(),
         stages: vec![Stage::Core, Stage::Cbem, Stage::Finetune],
+        pretrain: None,
         core,
         cbem: Some(cbem),
         finetune: ft.clone(),
@@ -155,4 +156,75 @@ fn finetune_refuses_a_single_stage_core() {
     .unwrap_err()
     .to_string();
     assert!(err.contains("cascaded core"), "{err}");
+}
+
+/// The pretrain step (docs/DESIGN.md §6.1): supervised on the labelled pairs, the core step then
+/// starts from its weights, and `routine.json` records both steps' wall times.
+#[test]
+fn pretrain_step_trains_supervised_and_seeds_the_core_step() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let (unl, lab) = (t.join("a"), t.join("b"));
+    data(&unl, "city-a", 3, 2);
+    data(&lab, "city-b", 4, 2);
+    let mut tc = TrainConfig::preset("tiny3").unwrap();
+    (tc.crop, tc.batch, tc.steps, tc.steps_per_epoch, tc.warmup) = (64, 1, 2, 2, 1);
+    let core = RunConfig {
+        model: ModelConfig::preset("tiny3").unwrap(),
+        train: tc,
+        data: unl.clone(),
+        format: "us3d".into(),
+    };
+    let mut pre = core.clone();
+    pre.data = lab;
+    pre.train.supervised = true;
+    pre.train.steps = 3;
+    let out = t.join("routine");
+    let r = Routine {
+        out: out.clone(),
+        stages: vec![Stage::Pretrain, Stage::Core],
+        pretrain: None,
+        core,
+        cbem: None,
+        finetune: FinetuneConfig::default(),
+        export: None,
+        name: "tiny3".into(),
+        progress: false,
+    };
+    // without pretraining data the routine stops before training anything
+    let err = run(&r).unwrap_err().to_string();
+    assert!(err.contains("pretrain stage needs labelled pairs"), "{err}");
+    assert!(!out.join("core").exists());
+
+    let r = Routine {
+        pretrain: Some(pre),
+        ..r
+    };
+    run(&r).unwrap();
+    let cfg = |d: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(out.join(d).join("config.json")).unwrap())
+            .unwrap()
+    };
+    assert_eq!(cfg("pretrain")["train"]["supervised"], true);
+    assert_ne!(cfg("core")["train"]["supervised"], true);
+    assert_eq!(
+        cfg("core")["train"]["init_from"].as_str().map(Path::new),
+        Some(out.join("pretrain").as_path())
+    );
+    // the supervised log carries the supervised loss, the core's the unsupervised one
+    let log = std::fs::read_to_string(out.join("pretrain/log.jsonl")).unwrap();
+    assert!(log.contains("\"supervised\""), "{log}");
+    let times = stage_times(&out);
+    let names: Vec<&str> = times.iter().map(|t| t.stage.as_str()).collect();
+    assert_eq!(names, ["pretrain", "core"]);
+    assert_eq!((times[0].steps, times[1].steps), (3, 2));
+    for t in &times {
+        // no kill, no early stop: the logged steps are part of the checkpoint's wall time,
+        // which adds the validation passes
+        assert!(t.logged_step_secs > 0.0, "{t:?}");
+        assert!(t.logged_step_secs <= t.train_secs, "{t:?}");
+    }
+    let saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join(ROUTINE_TIMES)).unwrap()).unwrap();
+    assert_eq!(saved["stages"].as_array().unwrap().len(), 2);
 }

@@ -57,6 +57,8 @@ impl CbemPresetArg {
 /// Steps of the routine (`--stages`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum StageArg {
+    /// Supervised pretraining on synthetic pairs with ground truth.
+    Pretrain,
     /// The core without ground truth.
     Core,
     /// CBEM on labelled pairs, core frozen.
@@ -70,6 +72,7 @@ impl StageArg {
     pub fn stage(self) -> cbem_train::routine::Stage {
         use cbem_train::routine::Stage;
         match self {
+            StageArg::Pretrain => Stage::Pretrain,
             StageArg::Core => Stage::Core,
             StageArg::Cbem => Stage::Cbem,
             StageArg::Finetune => Stage::Finetune,

@@ -231,7 +231,31 @@ fn routine_steps_out_of_order_are_refused_before_any_folder_exists() {
         "--out",
         s(&run),
     ]);
-    assert_fails(&o, "order core,cbem,finetune");
+    assert_fails(&o, "order pretrain,core,cbem,finetune");
+    assert!(!run.exists(), "a refused routine left {}", run.display());
+}
+
+#[test]
+fn routine_with_a_missing_pretraining_folder_is_refused_before_any_folder_exists() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data);
+    let run = tmp.path().join("routine");
+    let missing = tmp.path().join("no-such-labelled");
+    let o = cbem(&[
+        "train",
+        "--data",
+        s(&data),
+        "--preset",
+        "tiny3",
+        "--stages",
+        "pretrain,core",
+        "--pretrain-data",
+        s(&missing),
+        "--out",
+        s(&run),
+    ]);
+    assert_fails(&o, "no-such-labelled");
     assert!(!run.exists(), "a refused routine left {}", run.display());
 }
 

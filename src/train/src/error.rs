@@ -109,6 +109,9 @@ pub enum Error {
     /// The CBEM step of the routine has no labelled pairs.
     #[error("the cbem stage needs labelled pairs")]
     NeedsLabelled,
+    /// The pretrain step of the routine has no labelled pairs to pretrain on.
+    #[error("the pretrain stage needs labelled pairs (synthetic pairs with ground truth)")]
+    NeedsPretrainData,
     /// A routine step whose input step has not finished.
     #[error("the {step} step has not finished ({} is missing); run it first", missing.display())]
     NotFinished {
@@ -118,7 +121,7 @@ pub enum Error {
         missing: PathBuf,
     },
     /// An unknown routine step name.
-    #[error("unknown stage {name:?} (expected core, cbem or finetune)")]
+    #[error("unknown stage {name:?} (expected pretrain, core, cbem or finetune)")]
     UnknownStage {
         /// The name given.
         name: String,

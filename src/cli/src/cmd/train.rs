@@ -79,10 +79,20 @@ pub struct TrainArgs {
     #[arg(long)]
     vshift: Option<f32>,
     /// Run the paper's routine instead of the core alone: any in-order subset of
-    /// core,cbem,finetune. --out is then the routine's folder (core/, cbem/, finetune/ inside);
-    /// each step resumes where it stopped and finished steps are skipped.
+    /// pretrain,core,cbem,finetune. --out is then the routine's folder (pretrain/, core/, cbem/,
+    /// finetune/ inside); each step resumes where it stopped and finished steps are skipped.
     #[arg(long, value_enum, value_delimiter = ',')]
     stages: Option<Vec<StageArg>>,
+    /// Labelled pairs (e.g. `cbem synth` output) for the pretrain step, which trains with
+    /// --supervised from --init, and from whose weights the core step then starts.
+    #[arg(long)]
+    pretrain_data: Option<PathBuf>,
+    /// Layout of the pretraining folder.
+    #[arg(long, value_enum, default_value_t = FormatArg::Us3d)]
+    pretrain_format: FormatArg,
+    /// Steps of the pretrain step (default: those of the core step).
+    #[arg(long)]
+    pretrain_steps: Option<usize>,
     /// Labelled pairs of another domain for the cbem step.
     #[arg(long)]
     labelled: Option<PathBuf>,
@@ -215,6 +225,19 @@ fn write_provenance(out: &Path, resume: bool) -> Result<()> {
     Ok(())
 }
 
+/// The pretrain step's configuration: the core's with supervision on the labelled pairs.
+fn pretrain_config(a: &TrainArgs, rc: &RunConfig) -> Option<RunConfig> {
+    let data = a.pretrain_data.clone()?;
+    let mut pre = rc.clone();
+    pre.data = data;
+    pre.format = a.pretrain_format.name();
+    pre.train.supervised = true;
+    if let Some(n) = a.pretrain_steps {
+        pre.train.steps = n;
+    }
+    Some(pre)
+}
+
 /// The routine's steps in the folder `--out`.
 fn run_routine(a: &TrainArgs, rc: RunConfig, stages: Vec<Stage>) -> Result<()> {
     let cbem = match &a.labelled {
@@ -258,6 +281,7 @@ fn run_routine(a: &TrainArgs, rc: RunConfig, stages: Vec<Stage>) -> Result<()> {
     let t = Instant::now();
     let r = Routine {
         out: a.out.clone(),
+        pretrain: pretrain_config(a, &rc),
         stages,
         name: rc.model.preset.clone(),
         core: rc,
@@ -295,6 +319,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
         routine::check_stages(s)?;
     }
     list_pairs(&rc.data, rc.format.parse()?)?;
+    if let Some(p) = &a.pretrain_data {
+        list_pairs(p, a.pretrain_format.format())?;
+    }
     let created = !a.out.exists();
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
