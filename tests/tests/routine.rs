@@ -21,6 +21,18 @@ fn data(dir: &Path, dom: &str, seed: u64, pairs: usize) {
     write_us3d(dir, &cfg, seed, pairs, "SYN").unwrap();
 }
 
+/// A tiny3 core run of 2 steps on 64 px crops of `data`.
+fn tiny3_core(data: &Path) -> RunConfig {
+    let mut tc = TrainConfig::preset("tiny3").unwrap();
+    (tc.crop, tc.batch, tc.steps, tc.steps_per_epoch, tc.warmup) = (64, 1, 2, 2, 1);
+    RunConfig {
+        model: ModelConfig::preset("tiny3").unwrap(),
+        train: tc,
+        data: data.to_path_buf(),
+        format: "us3d".into(),
+    }
+}
+
 #[test]
 fn routine_runs_skips_finished_steps_and_exports_the_finetuned_core_with_cbem() {
     let tmp = tempfile::tempdir().unwrap();
@@ -28,15 +40,8 @@ fn routine_runs_skips_finished_steps_and_exports_the_finetuned_core_with_cbem() 
     let (unl, lab) = (t.join("a"), t.join("b"));
     data(&unl, "city-a", 3, 4);
     data(&lab, "city-b", 4, 2);
-    let mut tc = TrainConfig::preset("tiny3").unwrap();
-    (tc.crop, tc.batch, tc.steps, tc.steps_per_epoch, tc.warmup) = (64, 1, 2, 2, 1);
-    tc.loss.occlusion_from = 1;
-    let core = RunConfig {
-        model: ModelConfig::preset("tiny3").unwrap(),
-        train: tc,
-        data: unl.clone(),
-        format: "us3d".into(),
-    };
+    let mut core = tiny3_core(&unl);
+    core.train.loss.occlusion_from = 1;
     let cbem = CbemRunConfig {
         cbem: CbemConfig::preset("tiny").unwrap(),
         train: CbemTrainConfig {
@@ -167,14 +172,7 @@ fn pretrain_step_trains_supervised_and_seeds_the_core_step() {
     let (unl, lab) = (t.join("a"), t.join("b"));
     data(&unl, "city-a", 3, 2);
     data(&lab, "city-b", 4, 2);
-    let mut tc = TrainConfig::preset("tiny3").unwrap();
-    (tc.crop, tc.batch, tc.steps, tc.steps_per_epoch, tc.warmup) = (64, 1, 2, 2, 1);
-    let core = RunConfig {
-        model: ModelConfig::preset("tiny3").unwrap(),
-        train: tc,
-        data: unl.clone(),
-        format: "us3d".into(),
-    };
+    let core = tiny3_core(&unl);
     let mut pre = core.clone();
     pre.data = lab;
     pre.train.supervised = true;

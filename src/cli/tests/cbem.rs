@@ -214,49 +214,41 @@ fn resume_keeps_the_starting_command_in_the_provenance() {
     assert!(resumed[0]["command"].as_str().unwrap().contains("--resume"));
 }
 
-#[test]
-fn routine_steps_out_of_order_are_refused_before_any_folder_exists() {
+/// `cbem train --preset tiny3` on fresh synthetic data with `extra` appended must fail naming
+/// `expect` and leave no run folder behind.
+fn refused_routine(extra: &[&str], expect: &str) {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     synth(&data);
     let run = tmp.path().join("routine");
-    let o = cbem(&[
+    let mut args = vec![
         "train",
         "--data",
         s(&data),
         "--preset",
         "tiny3",
-        "--stages",
-        "cbem,core",
         "--out",
         s(&run),
-    ]);
-    assert_fails(&o, "order pretrain,core,cbem,finetune");
+    ];
+    args.extend_from_slice(extra);
+    assert_fails(&cbem(&args), expect);
     assert!(!run.exists(), "a refused routine left {}", run.display());
+}
+
+#[test]
+fn routine_steps_out_of_order_are_refused_before_any_folder_exists() {
+    refused_routine(
+        &["--stages", "cbem,core"],
+        "order pretrain,core,cbem,finetune",
+    );
 }
 
 #[test]
 fn routine_with_a_missing_pretraining_folder_is_refused_before_any_folder_exists() {
     let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("data");
-    synth(&data);
-    let run = tmp.path().join("routine");
     let missing = tmp.path().join("no-such-labelled");
-    let o = cbem(&[
-        "train",
-        "--data",
-        s(&data),
-        "--preset",
-        "tiny3",
-        "--stages",
-        "pretrain,core",
-        "--pretrain-data",
-        s(&missing),
-        "--out",
-        s(&run),
-    ]);
-    assert_fails(&o, "no-such-labelled");
-    assert!(!run.exists(), "a refused routine left {}", run.display());
+    let extra = ["--stages", "pretrain,core", "--pretrain-data", s(&missing)];
+    refused_routine(&extra, "no-such-labelled");
 }
 
 /// A tiny run stopped after its first checkpoint, for the corruption tests below.
