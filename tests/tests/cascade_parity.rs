@@ -10,11 +10,12 @@
 use candle_core::Module;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
+use cbem_core::plane::Plane;
 use cbem_export::{Dim, GraphBuilder};
 use cbem_nn::config::{ModelConfig, RefineConfig};
 use cbem_nn::init::seeded_init;
 use cbem_nn::layers::{hourglass3d, Emit};
-use cbem_nn::model::RefineAggregation;
+use cbem_nn::model::{CoreModel, CoreOutput, RefineAggregation};
 use cbem_nn::ops;
 use cbem_runner::ort::Engine;
 use cbem_tests::{abs_diff, run_onnx, textured_pair, write_untrained_run};
@@ -23,6 +24,16 @@ use cbem_train::core_training::load_run;
 
 const LAYER_TOL: f32 = 1e-5;
 const CASCADE_TOL: f32 = 1e-4;
+
+/// The candle cascade on one pair of planes.
+fn candle_forward(model: &CoreModel, l: &Plane, r: &Plane) -> CoreOutput {
+    let dev = Device::Cpu;
+    let (lt, rt) = (
+        plane_tensor(l, &dev).unwrap(),
+        plane_tensor(r, &dev).unwrap(),
+    );
+    model.forward(&lt, &rt).unwrap()
+}
 
 fn dims_of(t: &Tensor) -> Vec<Dim> {
     t.dims().iter().map(|&d| Dim::Fixed(d as i64)).collect()
@@ -158,15 +169,9 @@ fn exported_cascade_matches_candle_on_two_sizes() {
     assert_eq!(rc.model, ModelConfig::preset("tiny3").unwrap());
     let env = cbem_tests::ort_env();
     let mut engine = Engine::load(env, &out, 2).unwrap();
-    let dev = Device::Cpu;
     for (w, h, shift) in [(96usize, 64usize, 5.0f32), (77, 45, -6.0)] {
         let (l, r) = textured_pair(w, h, shift);
-        let o = model
-            .forward(
-                &plane_tensor(&l, &dev).unwrap(),
-                &plane_tensor(&r, &dev).unwrap(),
-            )
-            .unwrap();
+        let o = candle_forward(&model, &l, &r);
         let cd = tensor_plane(&o.disp).unwrap().data;
         let cs = tensor_plane(&o.sigma).unwrap().data;
         let (od, os) = engine.run(&l, &r).unwrap();
@@ -230,15 +235,9 @@ fn exported_cascade_with_full_refinement_matches_candle() {
     let (_, _, model) = load_run(&run).unwrap();
     let env = cbem_tests::ort_env();
     let mut engine = Engine::load(env, &out, 2).unwrap();
-    let dev = Device::Cpu;
     for (w, h, shift) in [(96usize, 64usize, 5.0f32), (77, 45, -6.0)] {
         let (l, r) = textured_pair(w, h, shift);
-        let o = model
-            .forward(
-                &plane_tensor(&l, &dev).unwrap(),
-                &plane_tensor(&r, &dev).unwrap(),
-            )
-            .unwrap();
+        let o = candle_forward(&model, &l, &r);
         assert_eq!(o.stages.len(), 4);
         assert_eq!(o.stages[3].scale, 1);
         let cd = tensor_plane(&o.disp).unwrap().data;
@@ -308,7 +307,6 @@ fn exported_last_stage_matches_candle_and_follows_its_seed() {
 fn exported_cascade_with_range_pooling_matches_candle() {
     let tmp = tempfile::tempdir().unwrap();
     let env = cbem_tests::ort_env();
-    let dev = Device::Cpu;
     let (l, r) = textured_pair(96, 64, 5.0);
     let mut plain = None;
     for pool in [0usize, 1] {
@@ -323,12 +321,7 @@ fn exported_cascade_with_range_pooling_matches_candle() {
         cbem_train::export::export_run(&run, &out, "tiny3-pool").unwrap();
         let (back, _, model) = load_run(&run).unwrap();
         assert_eq!(back.model.refine[1].range_pool, pool, "config round trip");
-        let o = model
-            .forward(
-                &plane_tensor(&l, &dev).unwrap(),
-                &plane_tensor(&r, &dev).unwrap(),
-            )
-            .unwrap();
+        let o = candle_forward(&model, &l, &r);
         let cd = tensor_plane(&o.disp).unwrap().data;
         let mut engine = Engine::load(env, &out, 2).unwrap();
         let (od, _) = engine.run(&l, &r).unwrap();
