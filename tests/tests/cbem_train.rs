@@ -1,6 +1,7 @@
 //! CBEM end to end: training with the core frozen resumes exactly, `export_cbem` adds a
 //! `cbem.onnx` that computes what the trained candle model computes to a model folder whose
-//! core stays untouched and still loads in the runner, and refuses a folder of another core.
+//! core stays untouched and still loads in the runner, and refuses a folder of another core; a
+//! CBEM with the left-right input trains on a model folder's core and the runner feeds it.
 
 use candle_core::Device;
 use cbem_core::contract::files::{CBEM_ONNX, CBEM_WEIGHTS};
@@ -8,12 +9,14 @@ use cbem_core::contract::CBEM_INPUTS as INPUTS;
 use cbem_core::contract::CBEM_OUTPUT as OUTPUT;
 use cbem_core::manifest::{sha256_file, Manifest};
 use cbem_nn::cbem::CbemConfig;
+use cbem_runner::post::fusion::predict;
+use cbem_runner::post::WeightedMedian;
 use cbem_tests::{abs_diff, run_onnx, textured_pair, write_untrained_run};
 use cbem_train::batch::plane_tensor;
 use cbem_train::cbem_training::{
     load_cbem_run, train_cbem, CbemRunConfig, CbemTrainConfig, CbemTrainOptions,
 };
-use cbem_train::core_training::load_run;
+use cbem_train::core_training::{load_core, load_run};
 use cbem_train::export::export_cbem;
 use std::path::Path;
 
@@ -109,7 +112,7 @@ fn cbem_trains_resumes_exports_and_matches_its_graph() {
     let out = core_model.forward(&l, &r).unwrap();
     let ins = [l, r, out.disp, out.sigma];
     let want: Vec<f32> = cbem_model
-        .score(&ins[0], &ins[1], &ins[2], &ins[3])
+        .score(&ins[0], &ins[1], &ins[2], &ins[3], None)
         .unwrap()
         .flatten_all()
         .unwrap()
@@ -139,4 +142,81 @@ fn cbem_trains_resumes_exports_and_matches_its_graph() {
     assert!(err.contains("differ"), "{err}");
     assert!(!other_dir.join(CBEM_ONNX).exists());
     assert!(Manifest::load(&other_dir).unwrap().cbem.is_none());
+}
+
+/// The left-right variant end to end: trained with a model folder (not a run folder) as its
+/// core, exported, detected by the runner's engine, fed the right view's disparity, and giving
+/// the candle model's score up to the core's own candle/onnxruntime difference (1e-3, as above).
+#[test]
+fn cbem_with_the_lr_input_trains_on_a_model_folder_and_the_runner_feeds_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let (core, model_dir) = (t.join("core"), t.join("model"));
+    write_untrained_run(&core, "tiny", 9).unwrap();
+    cbem_train::export::export_run(&core, &model_dir, "tiny").unwrap();
+    let labelled = t.join("labelled");
+    let mut synth = cbem_core::synth::domain("city-b").unwrap();
+    synth.size = 64;
+    cbem_core::synth::write_us3d(&labelled, &synth, 1, 2, "SYN").unwrap();
+    let mut rc = run_config(&model_dir, &labelled);
+    rc.cbem.lr_input = true;
+    rc.train.steps = 2;
+    let a = t.join("cbem_lr");
+    let opts = CbemTrainOptions {
+        out: a.clone(),
+        resume: false,
+        stop_at: None,
+    };
+    assert!(train_cbem(&rc, &opts).unwrap().finished);
+    let m = export_cbem(&a, &model_dir).unwrap();
+    let inputs = m.provenance["cbem"]["inputs"].as_array().unwrap().len();
+    assert_eq!(inputs, INPUTS.len() + 1);
+
+    let env = cbem_tests::ort_env();
+    let mut engine = cbem_runner::ort::Engine::load(env, &model_dir, 1).unwrap();
+    assert!(engine.cbem_takes_right());
+    let (pl, pr) = textured_pair(77, 50, 2.0);
+    let (_, score) = engine.run(&pl, &pr).unwrap();
+
+    let (_, _, core_model) = load_core(&model_dir).unwrap();
+    let (_, _, cbem_model) = load_cbem_run(&a).unwrap();
+    let dev = Device::Cpu;
+    let (l, r) = (
+        plane_tensor(&pl, &dev).unwrap(),
+        plane_tensor(&pr, &dev).unwrap(),
+    );
+    let out = core_model.forward(&l, &r).unwrap();
+    let rd = core_model.right_disparity(&l, &r).unwrap();
+    let want: Vec<f32> = cbem_model
+        .score(&l, &r, &out.disp, &out.sigma, Some(&rd))
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let (max, _) = abs_diff(&want, &score.data);
+    assert!(max <= 1e-3, "engine score differs from candle by {max}");
+    // the score does depend on the right view's disparity
+    let (d, s) = engine.core(&pl, &pr, None).unwrap();
+    let far = cbem_core::plane::Plane::filled(77, 50, 30.0);
+    let moved = engine
+        .cbem_score(&pl, &pr, &d, &s, Some(&far))
+        .unwrap()
+        .unwrap();
+    assert!(abs_diff(&moved.data, &score.data).0 > 1e-3);
+    // without it the graph cannot run: an error, not a score
+    assert!(engine.cbem_score(&pl, &pr, &d, &s, None).is_err());
+    // the post-filtered prediction runs through the same path
+    let p = predict(
+        &mut engine,
+        &pl,
+        &pr,
+        None,
+        &[1],
+        WeightedMedian::DEFAULT,
+        1,
+        None,
+    )
+    .unwrap();
+    assert!(p.score.data.iter().all(|&v| v > 0.0 && v < 1.0));
 }

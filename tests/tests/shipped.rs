@@ -123,6 +123,7 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
             post,
             2,
             None,
+            None,
         )
         .unwrap();
         st_f.accumulate(&f.data, &gt.data, dmin, dmax);

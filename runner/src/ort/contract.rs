@@ -4,7 +4,8 @@
 
 use crate::error::{Error, Result};
 use cbem_core::contract::{
-    CBEM_INPUTS, CBEM_OUTPUT, CORE_INPUTS, CORE_OUTPUTS, SEED_INPUTS, STATS_INPUTS,
+    CBEM_INPUTS, CBEM_OUTPUT, CBEM_RIGHT_INPUT, CORE_INPUTS, CORE_OUTPUTS, SEED_INPUTS,
+    STATS_INPUTS,
 };
 use ort::session::Session;
 use ort::value::{TensorElementType, ValueType};
@@ -74,20 +75,28 @@ pub fn check_core_last(dir: &Path, session: &Session) -> Result<()> {
     Ok(())
 }
 
-/// Checks the CBEM graph of the model in `dir`.
-pub fn check_cbem(dir: &Path, session: &Session) -> Result<()> {
+/// Checks the CBEM graph of the model in `dir`; returns whether it also takes the right view's
+/// disparity ([`CBEM_RIGHT_INPUT`], a CBEM with the left-right input).
+pub fn check_cbem(dir: &Path, session: &Session) -> Result<bool> {
+    let inputs = session.inputs();
+    let takes_right = inputs.iter().any(|o| o.name() == CBEM_RIGHT_INPUT);
+    let mut want = CBEM_INPUTS.to_vec();
+    if takes_right {
+        want.push(CBEM_RIGHT_INPUT);
+    }
     check_outlets(
         dir,
         "CBEM input",
-        session.inputs().iter().map(|o| (o.name(), o.dtype())),
-        &CBEM_INPUTS,
+        inputs.iter().map(|o| (o.name(), o.dtype())),
+        &want,
     )?;
     check_outlets(
         dir,
         "CBEM output",
         session.outputs().iter().map(|o| (o.name(), o.dtype())),
         &[CBEM_OUTPUT],
-    )
+    )?;
+    Ok(takes_right)
 }
 
 /// Checks the optional [`STATS_INPUTS`] found in a graph: both or neither, each an f32 tensor of

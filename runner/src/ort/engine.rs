@@ -4,7 +4,8 @@ use super::contract::{check_cbem, check_core, check_core_last};
 use super::folder::check_sha;
 use crate::error::{Error, Result};
 use cbem_core::contract::{
-    CBEM_INPUTS, CBEM_OUTPUT, CORE_INPUTS, CORE_OUTPUTS, SEED_INPUTS, STATS_INPUTS,
+    CBEM_INPUTS, CBEM_OUTPUT, CBEM_RIGHT_INPUT, CORE_INPUTS, CORE_OUTPUTS, SEED_INPUTS,
+    STATS_INPUTS,
 };
 use cbem_core::manifest::Manifest;
 use cbem_core::plane::Plane;
@@ -30,6 +31,8 @@ pub struct Engine {
     session: Session,
     has_stats: bool,
     cbem: Option<Session>,
+    /// Whether the CBEM graph takes the right view's disparity (its left-right input).
+    cbem_takes_right: bool,
     /// The seeded last-stage graph, when the folder has one.
     last: Option<Session>,
     /// Whether upscaled runs use [`Engine::core_last`] (docs/DESIGN.md §8).
@@ -105,13 +108,13 @@ impl Engine {
         let core = check_sha(dir, &manifest.core)?;
         let session = build_session(env, dir, &core, &manifest.core.file, threads)?;
         let has_stats = check_core(dir, &session)?;
-        let cbem = match &manifest.cbem {
-            None => None,
+        let (cbem, cbem_takes_right) = match &manifest.cbem {
+            None => (None, false),
             Some(entry) => {
                 let file = check_sha(dir, entry)?;
                 let cb = build_session(env, dir, &file, &entry.file, threads)?;
-                check_cbem(dir, &cb)?;
-                Some(cb)
+                let takes_right = check_cbem(dir, &cb)?;
+                (Some(cb), takes_right)
             }
         };
         let last = match &manifest.core_last {
@@ -129,6 +132,7 @@ impl Engine {
             session,
             has_stats,
             cbem,
+            cbem_takes_right,
             last,
             seeded_upscale: false,
             shrink: shrinking_run_options()?,
@@ -167,6 +171,28 @@ impl Engine {
         self.cbem.is_some()
     }
 
+    /// Whether the CBEM graph takes the right view's disparity ([`CBEM_RIGHT_INPUT`]): then
+    /// every score needs the core's run on the mirrored pair too (docs/DESIGN.md §5).
+    pub fn cbem_takes_right(&self) -> bool {
+        self.cbem_takes_right
+    }
+
+    /// The right view's disparity in the left view's sign (x_l = x_r + d) when the CBEM graph
+    /// takes it, else None: the core on the mirrored, swapped pair (swapped `stats`), flipped
+    /// back.
+    pub fn right_disparity_for_cbem(
+        &mut self,
+        left: &Plane,
+        right: &Plane,
+        stats: Option<(ViewStats, ViewStats)>,
+    ) -> Result<Option<Plane>> {
+        if !self.cbem_takes_right {
+            return Ok(None);
+        }
+        let (d, _) = self.core(&right.flip_x(), &left.flip_x(), stats.map(|(a, b)| (b, a)))?;
+        Ok(Some(d.flip_x()))
+    }
+
     /// Whether the graph takes [`STATS_INPUTS`], i.e. whether the stats of [`Engine::core`] can
     /// replace the per-image standardisation statistics.
     pub fn has_stats(&self) -> bool {
@@ -197,7 +223,8 @@ impl Engine {
     /// graph (see [`Engine::has_cbem`]), else the core's sigma in pixels.
     pub fn run(&mut self, left: &Plane, right: &Plane) -> Result<(Plane, Plane)> {
         let (disparity, sigma) = self.core(left, right, None)?;
-        match self.cbem_score(left, right, &disparity, &sigma)? {
+        let rd = self.right_disparity_for_cbem(left, right, None)?;
+        match self.cbem_score(left, right, &disparity, &sigma, rd.as_ref())? {
             Some(score) => Ok((disparity, score)),
             None => Ok((disparity, sigma)),
         }
@@ -354,9 +381,10 @@ impl Engine {
         right: &Plane,
         disparity: &Plane,
         sigma: &Plane,
+        right_disparity: Option<&Plane>,
     ) -> Result<Option<Plane>> {
         let (w, h) = (left.width, left.height);
-        for p in [right, disparity, sigma] {
+        for p in [right, disparity, sigma].into_iter().chain(right_disparity) {
             if (p.width, p.height) != (w, h) || p.data.len() != w * h {
                 return Err(Error::Mismatch(format!(
                     "CBEM inputs must all be {w}x{h}, got a {}x{} plane",
@@ -370,12 +398,24 @@ impl Engine {
             return Ok(None);
         };
         let what = "a CBEM input";
-        let inputs = ort::inputs![
+        let mut inputs = ort::inputs![
             CBEM_INPUTS[0] => tensor(left, shape, what)?,
             CBEM_INPUTS[1] => tensor(right, shape, what)?,
             CBEM_INPUTS[2] => tensor(disparity, shape, what)?,
             CBEM_INPUTS[3] => tensor(sigma, shape, what)?,
         ];
+        match (self.cbem_takes_right, right_disparity) {
+            (true, Some(rd)) => {
+                inputs.push((CBEM_RIGHT_INPUT.into(), tensor(rd, shape, what)?.into()))
+            }
+            (false, None) => {}
+            (takes, _) => {
+                return Err(Error::Mismatch(format!(
+                    "this CBEM graph {} the right view's disparity",
+                    if takes { "needs" } else { "takes no" }
+                )))
+            }
+        }
         let out = cb.run(inputs).map_err(|e| {
             Error::ort(
                 format!("model {}: running the CBEM graph on {w}x{h}", dir.display()),

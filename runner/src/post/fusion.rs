@@ -13,7 +13,7 @@
 
 use super::lr::{filter_pair, votes_for};
 use super::median::{plane_std, usable, weighted_median_fused, WeightedMedian};
-use super::scaled::{core_scaled, core_scaled_in};
+use super::scaled::{core_scaled, core_scaled_in, right_scaled};
 use crate::error::{Error, Param, ParamProblem, Result};
 use crate::ort::{Engine, ViewStats};
 use cbem_core::plane::Plane;
@@ -132,7 +132,15 @@ pub fn predict(
         problem: ParamProblem::Empty,
     })?;
     let (d0, sigma0) = core_scaled(engine, left, right, stats, base)?;
-    let s0 = match engine.cbem_score(left, right, &d0, &sigma0)? {
+    // A CBEM with the left-right input scores every candidate against the base run's right view:
+    // one more core run per tile, shared with the left-right votes.
+    let dr0 = if engine.cbem_takes_right() {
+        Some(right_scaled(engine, left, right, stats, base)?)
+    } else {
+        None
+    };
+    let dr0 = dr0.as_ref();
+    let s0 = match engine.cbem_score(left, right, &d0, &sigma0, dr0)? {
         Some(q) => q,
         None => sigma0.clone(),
     };
@@ -146,8 +154,9 @@ pub fn predict(
             (y1 + r).min(h),
         )
     });
-    let cands = candidates(engine, left, right, stats, extra, (&d0, &sigma0), need)?;
+    let cands = candidates(engine, left, right, stats, extra, (&d0, &sigma0, dr0), need)?;
     if cands.is_empty() {
+        let known = dr0.filter(|_| base == 1);
         let disp = filter_pair(
             engine,
             left,
@@ -158,6 +167,7 @@ pub fn predict(
             p,
             threads,
             region,
+            known,
         )?;
         return Ok(Prediction {
             disp,
@@ -178,9 +188,9 @@ pub fn predict(
         };
         let mut all = vec![base];
         all.extend(cands);
-        fuse_median(engine, left, right, stats, &all, p, threads, region)?
+        fuse_median(engine, left, right, stats, &all, p, threads, region, dr0)?
     };
-    let score = rescore(engine, left, right, &disp, sigma0)?;
+    let score = rescore(engine, left, right, &disp, sigma0, dr0)?;
     Ok(Prediction { disp, score, fused })
 }
 
@@ -196,14 +206,15 @@ struct Candidate {
 
 /// Runs the scales beyond the base whose shrunk range holds the base run's disparities `d0`,
 /// over `need` (see [`core_scaled_in`]); pixels a run did not compute take the base run's
-/// (disparity, sigma) for CBEM's context and get no vote.
+/// (disparity, sigma) for CBEM's context and get no vote. `dr0` is the base run's right-view
+/// disparity for a CBEM that takes it.
 fn candidates(
     engine: &mut Engine,
     left: &Plane,
     right: &Plane,
     stats: Option<(ViewStats, ViewStats)>,
     extra: &[usize],
-    (d0, sigma0): (&Plane, &Plane),
+    (d0, sigma0, dr0): (&Plane, &Plane, Option<&Plane>),
     need: Option<(usize, usize, usize, usize)>,
 ) -> Result<Vec<Candidate>> {
     let mut cands = Vec::new();
@@ -221,7 +232,9 @@ fn candidates(
                 (d.data[i], sigma.data[i], *c) = (d0.data[i], sigma0.data[i], false);
             }
         }
-        let sc = engine.cbem_score(left, right, &d, &sigma)?.unwrap_or(sigma);
+        let sc = engine
+            .cbem_score(left, right, &d, &sigma, dr0)?
+            .unwrap_or(sigma);
         let guard = d0
             .data
             .iter()
@@ -266,7 +279,8 @@ fn lowest_score(
     disp
 }
 
-/// With the filter: one weighted median over the votes of every candidate (the base first).
+/// With the filter: one weighted median over the votes of every candidate (the base first,
+/// whose right-view disparity `dr0` may be known already).
 #[allow(clippy::too_many_arguments)]
 fn fuse_median(
     engine: &mut Engine,
@@ -277,9 +291,11 @@ fn fuse_median(
     p: WeightedMedian,
     threads: usize,
     region: (usize, usize, usize, usize),
+    dr0: Option<&Plane>,
 ) -> Result<Plane> {
     let mut votes = Vec::with_capacity(all.len());
-    for c in all {
+    for (i, c) in all.iter().enumerate() {
+        let known = dr0.filter(|_| i == 0);
         let mut v = votes_for(
             engine,
             left,
@@ -289,6 +305,7 @@ fn fuse_median(
             stats,
             p,
             c.scale,
+            known,
         )?;
         if let Some(g) = &c.guard {
             v = Some(match v {
@@ -319,9 +336,10 @@ fn rescore(
     right: &Plane,
     disp: &Plane,
     sigma: Plane,
+    dr0: Option<&Plane>,
 ) -> Result<Plane> {
     Ok(engine
-        .cbem_score(left, right, disp, &sigma)?
+        .cbem_score(left, right, disp, &sigma, dr0)?
         .unwrap_or(sigma))
 }
 

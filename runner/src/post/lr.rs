@@ -1,7 +1,7 @@
 //! Left-right consistency: the check itself, and the post-filter's votes and runs that rest on it.
 
 use super::median::{plane_std, score_votes, weighted_median_in, WeightedMedian};
-use super::scaled::run_scaled;
+use super::scaled::right_scaled;
 use crate::error::Result;
 use crate::ort::{Engine, ViewStats};
 use cbem_core::contract::INVALID_DISP;
@@ -55,7 +55,8 @@ pub fn lr_distance(left: &[f32], right_same_sign: &[f32], width: usize) -> Vec<f
 /// Post-filters the left disparity `disp` of the pair (`left`, `right`) as `p` says, over
 /// `region` (None: everywhere). With `p.lr_support` it first runs `engine` on the mirrored,
 /// swapped pair (with the swapped `stats`) for the right view's disparity and lets only the
-/// left-right consistent pixels vote. With `p.score_votes` and a CBEM `score` (same size as
+/// left-right consistent pixels vote (`known_right`, the right view's disparity at scale 1, if
+/// already computed, spares that run). With `p.score_votes` and a CBEM `score` (same size as
 /// `disp`), votes are weighted by 1 - score. `stats` also gives the guide's scale (the left
 /// std); without it the left view's own std is used.
 #[allow(clippy::too_many_arguments)]
@@ -69,12 +70,13 @@ pub fn filter_pair(
     p: WeightedMedian,
     threads: usize,
     region: Option<(usize, usize, usize, usize)>,
+    known_right: Option<&Plane>,
 ) -> Result<Plane> {
     if p.radius == 0 {
         return Ok(disp);
     }
     let guide_std = stats.map_or_else(|| plane_std(left), |(a, _)| a.std);
-    let votes = votes_for(engine, left, right, &disp, score, stats, p, 1)?;
+    let votes = votes_for(engine, left, right, &disp, score, stats, p, 1, known_right)?;
     let region = region.unwrap_or((0, disp.width, 0, disp.height));
     Ok(weighted_median_in(
         &disp,
@@ -88,8 +90,9 @@ pub fn filter_pair(
 }
 
 /// The vote factors `p` asks for on `disp` (the core's answer at input `scale`): with
-/// `p.lr_support` its left-right check against the mirrored, swapped pair run at the same scale,
-/// times 1 - `score` with `p.score_votes` and a score; None when neither applies.
+/// `p.lr_support` its left-right check against the mirrored, swapped pair run at the same scale
+/// (or `known_right`, that run's answer if already computed), times 1 - `score` with
+/// `p.score_votes` and a score; None when neither applies.
 #[allow(clippy::too_many_arguments)]
 pub fn votes_for(
     engine: &mut Engine,
@@ -100,18 +103,15 @@ pub fn votes_for(
     stats: Option<(ViewStats, ViewStats)>,
     p: WeightedMedian,
     scale: usize,
+    known_right: Option<&Plane>,
 ) -> Result<Option<Vec<f32>>> {
     let mut votes: Option<Vec<f32>> = None;
     if p.lr_support {
-        let (dr, _) = run_scaled(
-            engine,
-            &right.flip_x(),
-            &left.flip_x(),
-            stats.map(|(a, b)| (b, a)),
-            scale,
-        )?;
-        // flipped back it is the right view's disparity with the left view's sign
-        let mask = lr_check(&disp.data, &dr.flip_x().data, disp.width);
+        let dr = match known_right {
+            Some(d) => std::borrow::Cow::Borrowed(d),
+            None => std::borrow::Cow::Owned(right_scaled(engine, left, right, stats, scale)?),
+        };
+        let mask = lr_check(&disp.data, &dr.data, disp.width);
         votes = Some(mask.into_iter().map(f32::from).collect());
     }
     if let Some(s) = score.filter(|_| p.score_votes) {

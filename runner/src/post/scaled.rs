@@ -106,20 +106,19 @@ pub fn core_scaled_in(
     Ok((disparity, sigma))
 }
 
-/// [`core_scaled`] followed by the CBEM graph, which scores the answer at the input's size, as it
-/// was trained; returns (disparity, error score), the score being sigma without a CBEM graph.
-pub fn run_scaled(
+/// The right view's disparity in the left view's sign (x_l = x_r + d) at input `scale`: the core
+/// run of [`core_scaled`] on the mirrored, swapped pair (swapped `stats`), flipped back. It feeds
+/// the left-right check and a CBEM with the left-right input.
+pub fn right_scaled(
     engine: &mut Engine,
     left: &Plane,
     right: &Plane,
     stats: Option<(ViewStats, ViewStats)>,
     scale: usize,
-) -> Result<(Plane, Plane)> {
-    let (disparity, sigma) = core_scaled(engine, left, right, stats, scale)?;
-    match engine.cbem_score(left, right, &disparity, &sigma)? {
-        Some(score) => Ok((disparity, score)),
-        None => Ok((disparity, sigma)),
-    }
+) -> Result<Plane> {
+    let swapped = stats.map(|(a, b)| (b, a));
+    let (dr, _) = core_scaled(engine, &right.flip_x(), &left.flip_x(), swapped, scale)?;
+    Ok(dr.flip_x())
 }
 
 /// The core on upsampled views, cut into sub-windows no larger than `budget` pixels (the base

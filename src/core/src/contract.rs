@@ -26,6 +26,10 @@ pub const STATS_INPUTS: [&str; 2] = ["left_stats", "right_stats"];
 /// The CBEM graph's inputs, in order: both views, the core's disparity and sigma.
 pub const CBEM_INPUTS: [&str; 4] = ["left", "right", "disparity", "sigma"];
 
+/// The extra input of a CBEM graph that takes the left-right distance (docs/DESIGN.md §5): the
+/// right view's disparity in the left view's sign (x_l = x_r + d), f32 [N, 1, H, W], px.
+pub const CBEM_RIGHT_INPUT: &str = "right_disparity";
+
 /// The CBEM graph's output: the probability that the disparity is off by more than 1 px.
 pub const CBEM_OUTPUT: &str = "score";
 

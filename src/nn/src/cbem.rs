@@ -12,19 +12,28 @@
 //! - sigma / [`CbemConfig::sigma_scale`]: the core's sigma in pixels divided by a fixed scale
 //!   (4 px) rather than by dmax, so that the input means the same thing for models of any range
 //!   and is O(1) where it matters (sigma of 0.5 to a few px separates right from wrong).
+//! - optionally ([`CbemConfig::lr_input`]) the left-right distance min(|d - d_r(x - d)|,
+//!   [`LR_CAP_PX`]) / sigma_scale, d_r the core's disparity of the right view (the mirrored,
+//!   swapped pair): the classical check, which ranks real-imagery errors as well as CBEM's
+//!   photometric cue alone does and carries information E_LR lacks (docs/DESIGN.md §5).
 
 use crate::error::{Error, Result};
 use crate::layers::{self, act, Act, Conv2d, Emit, EmitResult};
 use crate::ops;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use cbem_core::contract::{CBEM_INPUTS, CBEM_OUTPUT, CBEM_SIZE_MULTIPLE};
+use cbem_core::contract::{CBEM_INPUTS, CBEM_OUTPUT, CBEM_RIGHT_INPUT, CBEM_SIZE_MULTIPLE};
 use cbem_export::{Dim, GraphBuilder};
 use serde::{Deserialize, Serialize};
 
 /// H and W are padded to a multiple of this inside the network: the encoders halve the size and
 /// each hourglass halves it twice more, and the way back up must land on the same sizes.
 const SIZE_MULTIPLE: usize = CBEM_SIZE_MULTIPLE;
+
+/// The left-right distance is capped here before it enters the network: beyond a few pixels a
+/// disparity is wrong whatever the distance, and pixels whose match leaves the view (the warp
+/// reads zeros there) would otherwise feed values of the size of the range.
+pub const LR_CAP_PX: f32 = 16.0;
 
 /// Architecture of CBEM.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -39,6 +48,10 @@ pub struct CbemConfig {
     pub hourglasses: usize,
     /// The core's sigma (pixels) is divided by this before it enters the network.
     pub sigma_scale: f32,
+    /// A third input: the left-right distance of the core's disparity (the graph then takes the
+    /// right view's disparity too). Off in the presets; absent in older configurations.
+    #[serde(default)]
+    pub lr_input: bool,
 }
 
 impl CbemConfig {
@@ -62,6 +75,7 @@ impl CbemConfig {
             hg_channels: hg,
             hourglasses: 2,
             sigma_scale: 4.0,
+            lr_input: false,
         })
     }
 }
@@ -72,6 +86,7 @@ pub struct CbemModel {
     cfg: CbemConfig,
     enc_e: (Act<Conv2d>, Act<Conv2d>),
     enc_s: (Act<Conv2d>, Act<Conv2d>),
+    enc_lr: Option<(Act<Conv2d>, Act<Conv2d>)>,
     fuse: Act<Conv2d>,
     hourglasses: Vec<layers::Hourglass2d>,
     head: Conv2d,
@@ -93,7 +108,14 @@ impl CbemModel {
             cfg: cfg.clone(),
             enc_e: enc("enc_elr")?,
             enc_s: enc("enc_sigma")?,
-            fuse: act(layers::conv2d(vb.pp("fuse"), 2 * c, h, 3, 1)?),
+            enc_lr: cfg.lr_input.then(|| enc("enc_lr")).transpose()?,
+            fuse: act(layers::conv2d(
+                vb.pp("fuse"),
+                (2 + usize::from(cfg.lr_input)) * c,
+                h,
+                3,
+                1,
+            )?),
             hourglasses: (0..cfg.hourglasses)
                 .map(|i| layers::hourglass2d(vb.pp(format!("hg{i}")), h))
                 .collect::<candle_core::Result<_>>()?,
@@ -114,13 +136,34 @@ impl CbemModel {
             .abs()
     }
 
-    /// E_LR and the core's sigma (pixels), both [B, 1, H, W] of any size -> the logit of
-    /// "the core's disparity is off by more than 1 px", [B, 1, H, W].
-    pub fn forward(&self, e_lr: &Tensor, sigma: &Tensor) -> candle_core::Result<Tensor> {
+    /// The left-right distance min(|d - d_r(x - d)|, [`LR_CAP_PX`]) (pixels) of the left
+    /// disparity `disp` against the right view's `right_disp` in the left's sign (x_l = x_r + d),
+    /// both [B, 1, H, W]. d_r is sampled with the same linear warp as E_LR; where the match leaves
+    /// the view it reads 0, so the distance is |d| there.
+    pub fn lr_distance(disp: &Tensor, right_disp: &Tensor) -> candle_core::Result<Tensor> {
+        ops::warp_features(right_disp, disp)?
+            .squeeze(2)?
+            .sub(disp)?
+            .abs()?
+            .clamp(0f32, LR_CAP_PX)
+    }
+
+    /// E_LR, the core's sigma (pixels) and, for a CBEM with [`CbemConfig::lr_input`], the
+    /// left-right distance (pixels, [`CbemModel::lr_distance`]), all [B, 1, H, W] of any size ->
+    /// the logit of "the core's disparity is off by more than 1 px", [B, 1, H, W].
+    pub fn forward(
+        &self,
+        e_lr: &Tensor,
+        sigma: &Tensor,
+        lr: Option<&Tensor>,
+    ) -> candle_core::Result<Tensor> {
         let (_, _, h, w) = e_lr.dims4()?;
         let e = ops::pad_to_multiple(e_lr, SIZE_MULTIPLE)?;
         let s = ops::pad_to_multiple(sigma, SIZE_MULTIPLE)?;
-        let mut x = self.stem(&e, &s)?;
+        let lr = lr
+            .map(|t| ops::pad_to_multiple(t, SIZE_MULTIPLE))
+            .transpose()?;
+        let mut x = self.stem(&e, &s, lr.as_ref())?;
         for hg in &self.hourglasses {
             x = hg.forward(&x)?;
         }
@@ -130,37 +173,73 @@ impl CbemModel {
             .narrow(3, 0, w)
     }
 
-    /// The two encoders, their concatenation and the fusing conv: E_LR and sigma (pixels), both
-    /// already padded to a multiple of 8 -> [B, hg_channels, H/2, W/2]. Public so that this part,
-    /// which has only Conv, LeakyRelu, Mul and Concat, can be checked against candle-onnx too.
-    pub fn stem(&self, e_lr: &Tensor, sigma: &Tensor) -> candle_core::Result<Tensor> {
-        let s = (sigma * (1.0 / self.cfg.sigma_scale) as f64)?;
-        let fe = self.enc_e.1.forward(&self.enc_e.0.forward(e_lr)?)?;
-        let fs = self.enc_s.1.forward(&self.enc_s.0.forward(&s)?)?;
-        self.fuse.forward(&Tensor::cat(&[&fe, &fs], 1)?)
+    /// The encoders, their concatenation and the fusing conv: E_LR, sigma and the left-right
+    /// distance (pixels; given exactly when the configuration has `lr_input`), all already padded
+    /// to a multiple of 8 -> [B, hg_channels, H/2, W/2]. Public so that this part, which has only
+    /// Conv, LeakyRelu, Mul and Concat, can be checked against candle-onnx too.
+    pub fn stem(
+        &self,
+        e_lr: &Tensor,
+        sigma: &Tensor,
+        lr: Option<&Tensor>,
+    ) -> candle_core::Result<Tensor> {
+        let scale = (1.0 / self.cfg.sigma_scale) as f64;
+        let enc = |e: &(Act<Conv2d>, Act<Conv2d>), x: &Tensor| e.1.forward(&e.0.forward(x)?);
+        let mut parts = vec![
+            enc(&self.enc_e, e_lr)?,
+            enc(&self.enc_s, &(sigma * scale)?)?,
+        ];
+        match (&self.enc_lr, lr) {
+            (Some(el), Some(t)) => parts.push(enc(el, &(t * scale)?)?),
+            (None, None) => {}
+            (have, _) => candle_core::bail!(
+                "this CBEM {} the left-right distance",
+                if have.is_some() { "needs" } else { "takes no" }
+            ),
+        }
+        self.fuse.forward(&Tensor::cat(&parts, 1)?)
     }
 
-    /// ONNX emission of [`CbemModel::stem`].
-    pub fn emit_stem(&self, g: &mut GraphBuilder, e_lr: &str, sigma: &str) -> EmitResult {
-        let s = g.mul_scalar(sigma, 1.0 / self.cfg.sigma_scale);
-        let t = self.enc_e.0.emit(g, e_lr)?;
-        let fe = self.enc_e.1.emit(g, &t)?;
-        let t = self.enc_s.0.emit(g, &s)?;
-        let fs = self.enc_s.1.emit(g, &t)?;
-        let cat = g.concat(&[&fe, &fs], 1);
+    /// ONNX emission of [`CbemModel::stem`]; `lr` as there.
+    pub fn emit_stem(
+        &self,
+        g: &mut GraphBuilder,
+        e_lr: &str,
+        sigma: &str,
+        lr: Option<&str>,
+    ) -> EmitResult {
+        let scale = 1.0 / self.cfg.sigma_scale;
+        let enc = |g: &mut GraphBuilder, e: &(Act<Conv2d>, Act<Conv2d>), x: &str| -> EmitResult {
+            let t = e.0.emit(g, x)?;
+            e.1.emit(g, &t)
+        };
+        let fe = enc(g, &self.enc_e, e_lr)?;
+        let s = g.mul_scalar(sigma, scale);
+        let mut parts = vec![fe, enc(g, &self.enc_s, &s)?];
+        if let (Some(el), Some(t)) = (&self.enc_lr, lr) {
+            let t = g.mul_scalar(t, scale);
+            parts.push(enc(g, el, &t)?);
+        }
+        let refs: Vec<&str> = parts.iter().map(String::as_str).collect();
+        let cat = g.concat(&refs, 1);
         self.fuse.emit(g, &cat)
     }
 
-    /// The score sigmoid(logit) from the views and the core's outputs: what `cbem.onnx` computes.
+    /// The score sigmoid(logit) from the views and the core's outputs (with the right view's
+    /// disparity for a CBEM with `lr_input`): what `cbem.onnx` computes.
     pub fn score(
         &self,
         left: &Tensor,
         right: &Tensor,
         disp: &Tensor,
         sigma: &Tensor,
+        right_disp: Option<&Tensor>,
     ) -> candle_core::Result<Tensor> {
         let e = Self::e_lr(left, right, disp)?;
-        candle_nn::ops::sigmoid(&self.forward(&e, sigma)?)
+        let lr = right_disp
+            .map(|rd| Self::lr_distance(disp, rd))
+            .transpose()?;
+        candle_nn::ops::sigmoid(&self.forward(&e, sigma, lr.as_ref())?)
     }
 
     /// Emits E_LR from graph values `left`, `right`, `disparity` ([N, 1, H, W]).
@@ -171,11 +250,28 @@ impl CbemModel {
         g.node("Abs", &[&d], vec![])
     }
 
-    /// Emits [`CbemModel::forward`] on graph values `e_lr` and `sigma`; returns the logit.
-    pub fn emit(&self, g: &mut GraphBuilder, e_lr: &str, sigma: &str) -> EmitResult {
+    /// Emits [`CbemModel::lr_distance`] from graph values `disp`, `right_disp` ([N, 1, H, W]).
+    pub fn emit_lr_distance(g: &mut GraphBuilder, disp: &str, right_disp: &str) -> String {
+        let wr = ops::emit_warp_features(g, right_disp, disp, 1, 1);
+        let wr = g.squeeze(&wr, &[2]);
+        let d = g.sub(&wr, disp);
+        let a = g.node("Abs", &[&d], vec![]);
+        let cap = g.scalar_f32(LR_CAP_PX);
+        g.node("Min", &[&a, &cap], vec![])
+    }
+
+    /// Emits [`CbemModel::forward`] on graph values `e_lr`, `sigma` and `lr`; returns the logit.
+    pub fn emit(
+        &self,
+        g: &mut GraphBuilder,
+        e_lr: &str,
+        sigma: &str,
+        lr: Option<&str>,
+    ) -> EmitResult {
         let e = ops::emit_pad_to_multiple(g, e_lr, SIZE_MULTIPLE);
         let s = ops::emit_pad_to_multiple(g, sigma, SIZE_MULTIPLE);
-        let mut x = self.emit_stem(g, &e, &s)?;
+        let lr = lr.map(|t| ops::emit_pad_to_multiple(g, t, SIZE_MULTIPLE));
+        let mut x = self.emit_stem(g, &e, &s, lr.as_deref())?;
         for hg in &self.hourglasses {
             x = hg.emit(g, &x)?;
         }
@@ -197,11 +293,13 @@ impl CbemModel {
         let mut g = GraphBuilder::new("cbem-score");
         let dims: Vec<Dim> = vec!["N".into(), 1.into(), "H".into(), "W".into()];
         let names: Vec<String> = CBEM_INPUTS.iter().map(|n| g.input(n, &dims)).collect();
+        let right_disp = self.cfg.lr_input.then(|| g.input(CBEM_RIGHT_INPUT, &dims));
         g.push_scope("e_lr");
         let e = Self::emit_e_lr(&mut g, &names[0], &names[1], &names[2]);
+        let lr = right_disp.map(|rd| Self::emit_lr_distance(&mut g, &names[2], &rd));
         g.pop_scope();
         g.push_scope("cbem");
-        let logit = self.emit(&mut g, &e, &names[3])?;
+        let logit = self.emit(&mut g, &e, &names[3], lr.as_deref())?;
         let score = g.node("Sigmoid", &[&logit], vec![]);
         g.pop_scope();
         g.output(&score, CBEM_OUTPUT, &dims);
@@ -229,8 +327,18 @@ mod tests {
         let dev = Device::Cpu;
         let e = Tensor::rand(0f32, 1., (2, 1, 37, 53), &dev).unwrap();
         let s = Tensor::rand(0f32, 4., (2, 1, 37, 53), &dev).unwrap();
-        let z = m.forward(&e, &s).unwrap();
+        let z = m.forward(&e, &s, None).unwrap();
         assert_eq!(z.dims(), &[2, 1, 37, 53]);
+        // a CBEM without the left-right input refuses one, and one with it needs it
+        assert!(m.forward(&e, &s, Some(&s)).is_err());
+        let cfg = CbemConfig {
+            lr_input: true,
+            ..CbemConfig::preset("tiny").unwrap()
+        };
+        let (vm2, m2) = build_cbem(&cfg).unwrap();
+        seeded_init(&vm2, 1).unwrap();
+        assert!(m2.forward(&e, &s, None).is_err());
+        assert_eq!(m2.forward(&e, &s, Some(&s)).unwrap().dims(), z.dims());
         let names: Vec<String> = named_vars(&vm).into_iter().map(|(k, _)| k).collect();
         assert!(names.iter().all(|n| n.starts_with("cbem.")), "{names:?}");
         assert!(
@@ -260,5 +368,36 @@ mod tests {
         assert!(e[3..].iter().all(|v| v.abs() < 1e-6), "{e:?}");
         // outside the right view the warp reads zeros: E_LR is the left intensity
         assert!((e[0] - 0.3).abs() < 1e-6);
+    }
+
+    #[test]
+    fn lr_distance_is_zero_where_both_views_agree_and_capped_elsewhere() {
+        let dev = Device::Cpu;
+        // left disparity 3 everywhere; the right view's disparity (left's sign) is 3 except at
+        // right pixel 10, which left pixel 13 maps to, where it is 5
+        let mut right = vec![3f32; 24];
+        right[10] = 5.0;
+        let d = Tensor::full(3f32, (1, 1, 1, 24), &dev).unwrap();
+        let rd = Tensor::from_vec(right, (1, 1, 1, 24), &dev).unwrap();
+        let lr: Vec<f32> = CbemModel::lr_distance(&d, &rd)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!((lr[13] - 2.0).abs() < 1e-6, "{lr:?}");
+        assert!(lr[3..]
+            .iter()
+            .enumerate()
+            .all(|(i, v)| i + 3 == 13 || v.abs() < 1e-6));
+        // a disparity far outside the view's match reads 0 and is capped
+        let far = Tensor::full(40f32, (1, 1, 1, 24), &dev).unwrap();
+        let lr: Vec<f32> = CbemModel::lr_distance(&far, &rd)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(lr.iter().all(|&v| v == LR_CAP_PX), "{lr:?}");
     }
 }

@@ -8,7 +8,7 @@ use cbem_nn::cbem::CbemConfig;
 use cbem_train::cbem_training::{
     self, load_cbem_run, CbemRunConfig, CbemTrainConfig, CbemTrainOptions,
 };
-use cbem_train::core_training::load_run;
+use cbem_train::core_training::load_core;
 use cbem_train::export::export_cbem;
 use cbem_train::run::{files, RunFolder};
 use clap::Args;
@@ -18,7 +18,7 @@ use std::time::Instant;
 /// Arguments of `cbem train-cbem`.
 #[derive(Debug, Args)]
 pub struct TrainCbemArgs {
-    /// The core's run folder (written by `cbem train`).
+    /// The core: its run folder (written by `cbem train`) or an exported model folder.
     #[arg(long)]
     core: PathBuf,
     /// Labelled pairs (with ground truth), ideally of another domain.
@@ -33,6 +33,10 @@ pub struct TrainCbemArgs {
     /// CBEM preset.
     #[arg(long, value_enum, default_value_t = CbemPresetArg::Tiny)]
     preset: CbemPresetArg,
+    /// Also feed CBEM the left-right distance of the core's disparity (docs/DESIGN.md §5): one
+    /// more core run per pair here and per tile in the runner.
+    #[arg(long)]
+    lr_input: bool,
     /// Continue the run in --out from its newest checkpoint.
     #[arg(long)]
     resume: bool,
@@ -47,7 +51,10 @@ pub fn train(a: TrainCbemArgs) -> Result<()> {
         folder.config()?
     } else {
         CbemRunConfig {
-            cbem: CbemConfig::preset(a.preset.name())?,
+            cbem: CbemConfig {
+                lr_input: a.lr_input,
+                ..CbemConfig::preset(a.preset.name())?
+            },
             train: CbemTrainConfig::preset(a.preset.name()),
             core: a.core.clone(),
             labelled: a.labelled.clone(),
@@ -110,7 +117,7 @@ pub struct EvalCbemArgs {
 pub fn eval(a: EvalCbemArgs) -> Result<()> {
     let (rc, _, model) = load_cbem_run(&a.cbem)?;
     let core_run = a.core.unwrap_or(rc.core.clone());
-    let (_, _, core_model) = load_run(&core_run)?;
+    let (_, _, core_model) = load_core(&core_run)?;
     let samples = cbem_training::load_labelled(&a.data, a.format.format())?;
     let ev = cbem_training::evaluate(&core_model, &model, &samples)?;
     if a.json {

@@ -102,6 +102,9 @@ pub struct TrainArgs {
     /// CBEM preset of the cbem step.
     #[arg(long, value_enum, default_value_t = CbemPresetArg::Small)]
     cbem_preset: CbemPresetArg,
+    /// The cbem step's CBEM also takes the left-right distance (see `cbem train-cbem`).
+    #[arg(long)]
+    cbem_lr_input: bool,
     /// Override the CBEM steps.
     #[arg(long)]
     cbem_steps: Option<usize>,
@@ -247,7 +250,10 @@ fn run_routine(a: &TrainArgs, rc: RunConfig, stages: Vec<Stage>) -> Result<()> {
                 train.steps = v;
             }
             Some(CbemRunConfig {
-                cbem: CbemConfig::preset(a.cbem_preset.name())?,
+                cbem: CbemConfig {
+                    lr_input: a.cbem_lr_input,
+                    ..CbemConfig::preset(a.cbem_preset.name())?
+                },
                 train,
                 core: a.out.join("core"),
                 labelled: l.clone(),

@@ -96,6 +96,14 @@ impl CoreModel {
         self.forward_with_stats(left, right, None, None)
     }
 
+    /// The right view's final disparity in the left view's sign (x_l = x_r + d), detached: the
+    /// model run on the mirrored, swapped pair and flipped back (docs/DESIGN.md §2.1), which is
+    /// what a CBEM with the left-right input and the runner's left-right check compare against.
+    pub fn right_disparity(&self, left: &Tensor, right: &Tensor) -> Result<Tensor> {
+        let back = self.forward(&ops::flip_x(right)?, &ops::flip_x(left)?)?;
+        ops::flip_x(&back.disp.detach().contiguous()?)
+    }
+
     /// [`CoreModel::forward`] with optional (mean, std) per view replacing the image's own in the
     /// input standardisation: the candle counterpart of the graph inputs `left_stats` and
     /// `right_stats` set to (mean, std, 1). Tiled inference passes whole-scene values so that a

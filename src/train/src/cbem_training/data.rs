@@ -23,13 +23,21 @@ pub struct Prepared {
     pub sigma: Plane,
     /// The core's disparity, pixels.
     pub disp: Plane,
+    /// Its left-right distance (pixels, [`CbemModel::lr_distance`]), for a CBEM with the
+    /// left-right input.
+    pub lr: Option<Plane>,
     /// Ground truth.
     pub gt: Plane,
 }
 
 /// Runs the frozen core on whole pairs (no gradients are kept: its outputs are detached) and
-/// computes E_LR; pairs without ground truth are an error.
-pub fn prepare(core: &CoreModel, samples: &[StereoSample]) -> Result<Vec<Prepared>> {
+/// computes E_LR, and with `lr_input` the left-right distance (one more core run, on the
+/// mirrored pair); pairs without ground truth are an error.
+pub fn prepare(
+    core: &CoreModel,
+    samples: &[StereoSample],
+    lr_input: bool,
+) -> Result<Vec<Prepared>> {
     let dev = Device::Cpu;
     samples
         .iter()
@@ -42,26 +50,42 @@ pub fn prepare(core: &CoreModel, samples: &[StereoSample]) -> Result<Vec<Prepare
             let out = core.forward(&l, &r)?;
             let d = out.disp.detach();
             let e = CbemModel::e_lr(&l, &r, &d)?;
+            let lr = if lr_input {
+                let rd = core.right_disparity(&l, &r)?;
+                Some(tensor_plane(&CbemModel::lr_distance(&d, &rd)?)?)
+            } else {
+                None
+            };
             Ok(Prepared {
                 name: s.name.clone(),
                 e_lr: tensor_plane(&e)?,
                 sigma: tensor_plane(&out.sigma.detach())?,
                 disp: tensor_plane(&d)?,
+                lr,
                 gt,
             })
         })
         .collect()
 }
 
-/// A batch of random crops (the same window of every plane of a pair): (e_lr, sigma) tensors
-/// and the flat disparity and ground truth for the labels.
-pub fn cbem_batch(
-    data: &[Prepared],
-    tc: &CbemTrainConfig,
-    step: usize,
-) -> Result<(Tensor, Tensor, Vec<f32>, Vec<f32>)> {
+/// A batch of CBEM's inputs and labels.
+pub struct CbemBatch {
+    /// E_LR, [B, 1, h, w].
+    pub e_lr: Tensor,
+    /// The core's sigma, [B, 1, h, w].
+    pub sigma: Tensor,
+    /// The left-right distance, where the pairs carry it.
+    pub lr: Option<Tensor>,
+    /// The core's disparity, flat.
+    pub disp: Vec<f32>,
+    /// The ground truth, flat.
+    pub gt: Vec<f32>,
+}
+
+/// A batch of random crops (the same window of every plane of a pair).
+pub fn cbem_batch(data: &[Prepared], tc: &CbemTrainConfig, step: usize) -> Result<CbemBatch> {
     let mut rng = step_rng(tc.seed, step);
-    let (mut es, mut ss, mut ds, mut gs) = (vec![], vec![], vec![], vec![]);
+    let (mut es, mut ss, mut ls, mut ds, mut gs) = (vec![], vec![], vec![], vec![], vec![]);
     // one crop size for the whole batch, even where some pairs are smaller than the crop
     let cw = data.iter().map(|p| p.e_lr.width).fold(tc.crop, usize::min);
     let ch = data.iter().map(|p| p.e_lr.height).fold(tc.crop, usize::min);
@@ -72,13 +96,21 @@ pub fn cbem_batch(
         let y0 = rng.random_range(0..=h - ch);
         es.push(p.e_lr.crop(x0, y0, cw, ch));
         ss.push(p.sigma.crop(x0, y0, cw, ch));
+        if let Some(lr) = &p.lr {
+            ls.push(lr.crop(x0, y0, cw, ch));
+        }
         ds.extend(p.disp.crop(x0, y0, cw, ch).data);
         gs.extend(p.gt.crop(x0, y0, cw, ch).data);
     }
     let dev = Device::Cpu;
-    let e = planes_to_tensor(&es.iter().collect::<Vec<_>>(), &dev)?;
-    let s = planes_to_tensor(&ss.iter().collect::<Vec<_>>(), &dev)?;
-    Ok((e, s, ds, gs))
+    let stack = |v: &[Plane]| planes_to_tensor(&v.iter().collect::<Vec<_>>(), &dev);
+    Ok(CbemBatch {
+        e_lr: stack(&es)?,
+        sigma: stack(&ss)?,
+        lr: (!ls.is_empty()).then(|| stack(&ls)).transpose()?,
+        disp: ds,
+        gt: gs,
+    })
 }
 
 /// Loads every pair of a labelled folder.
@@ -100,6 +132,7 @@ mod tests {
             e_lr: Plane::filled(w, h, 0.1),
             sigma: Plane::filled(w, h, 1.0),
             disp: Plane::filled(w, h, 0.0),
+            lr: None,
             gt: Plane::filled(w, h, 0.5),
         };
         let data = [pair(50, 30), pair(20, 60)];
@@ -108,9 +141,10 @@ mod tests {
             batch: 3,
             ..CbemTrainConfig::preset("tiny")
         };
-        let (e, s, d, g) = cbem_batch(&data, &tc, 0).unwrap();
-        assert_eq!(e.dims(), &[3, 1, 30, 20]);
-        assert_eq!(s.dims(), e.dims());
-        assert_eq!((d.len(), g.len()), (3 * 600, 3 * 600));
+        let b = cbem_batch(&data, &tc, 0).unwrap();
+        assert_eq!(b.e_lr.dims(), &[3, 1, 30, 20]);
+        assert_eq!(b.sigma.dims(), b.e_lr.dims());
+        assert!(b.lr.is_none());
+        assert_eq!((b.disp.len(), b.gt.len()), (3 * 600, 3 * 600));
     }
 }

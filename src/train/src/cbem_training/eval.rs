@@ -26,13 +26,14 @@ pub struct CbemEval {
 /// Runs the core and CBEM on whole labelled pairs and computes [`CbemEval`].
 pub fn evaluate(core: &CoreModel, cbem: &CbemModel, samples: &[StereoSample]) -> Result<CbemEval> {
     let dmax = core.config().dmax;
-    let data = prepare(core, samples)?;
+    let data = prepare(core, samples, cbem.config().lr_input)?;
     let dev = Device::Cpu;
     let (mut score, mut sigma, mut pred, mut gt) = (vec![], vec![], vec![], vec![]);
     for p in &data {
         let e = plane_tensor(&p.e_lr, &dev)?;
         let s = plane_tensor(&p.sigma, &dev)?;
-        let z = cbem.forward(&e, &s)?;
+        let lr = p.lr.as_ref().map(|q| plane_tensor(q, &dev)).transpose()?;
+        let z = cbem.forward(&e, &s, lr.as_ref())?;
         score.extend(
             candle_nn::ops::sigmoid(&z)?
                 .flatten_all()?

@@ -4,7 +4,7 @@
 use crate::cbem_training::bce::bce_loss;
 use crate::cbem_training::config::CbemRunConfig;
 use crate::cbem_training::data::{cbem_batch, load_labelled, prepare, Prepared};
-use crate::core_training::load_run;
+use crate::core_training::load_core;
 use crate::error::{Error, Result};
 use crate::run::{self, load_weights, save_tensors, var_tensors, RunFolder, Session, Start};
 use crate::trainer::{self, EpochEnd, Schedule, StepLoss, Task};
@@ -62,9 +62,9 @@ impl Task for CbemTask<'_> {
 
     fn step(&mut self, step: usize) -> Result<StepLoss> {
         let tc = &self.rc.train;
-        let (e, s, d, g) = cbem_batch(self.data, tc, step)?;
-        let z = self.model.forward(&e, &s)?;
-        let (loss, pw, pos) = bce_loss(&z, &d, &g, self.dmax, tc.max_pos_weight)?;
+        let b = cbem_batch(self.data, tc, step)?;
+        let z = self.model.forward(&b.e_lr, &b.sigma, b.lr.as_ref())?;
+        let (loss, pw, pos) = bce_loss(&z, &b.disp, &b.gt, self.dmax, tc.max_pos_weight)?;
         Ok(StepLoss {
             loss,
             lr: tc.lr,
@@ -88,7 +88,7 @@ pub fn train_cbem(rc: &CbemRunConfig, opts: &CbemTrainOptions) -> Result<CbemTra
     }
     let folder = RunFolder::new(&opts.out);
     folder.create()?;
-    let (_, _, core) = load_run(&rc.core)?;
+    let (_, _, core) = load_core(&rc.core)?;
     let dmax = core.config().dmax;
     let samples = load_labelled(&rc.labelled, rc.format.parse()?)?;
     if samples.is_empty() {
@@ -97,7 +97,7 @@ pub fn train_cbem(rc: &CbemRunConfig, opts: &CbemTrainOptions) -> Result<CbemTra
             reason: "no labelled pairs".into(),
         });
     }
-    let data = prepare(&core, &samples)?;
+    let data = prepare(&core, &samples, rc.cbem.lr_input)?;
     drop(core);
     // `load` and `seeded_init` set the variables in place, which the model reads
     let (mut vm, model) = build_cbem(&rc.cbem)?;

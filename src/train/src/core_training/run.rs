@@ -42,13 +42,20 @@ pub fn build_model(cfg: &ModelConfig) -> Result<(VarMap, CoreModel)> {
 /// newest checkpoint), or an exported model folder (`model.json` + `core.safetensors`, e.g.
 /// `models/default`), so that a shipped model can seed training on a new domain.
 pub fn load_init(init: &Path) -> Result<(ModelConfig, VarMap)> {
+    let (cfg, vm, _) = load_core(init)?;
+    Ok((cfg, vm))
+}
+
+/// The core of a run folder or of an exported model folder (as [`load_init`] reads them), built:
+/// a shipped model can be the frozen core of a CBEM run too.
+pub fn load_core(path: &Path) -> Result<(ModelConfig, VarMap, CoreModel)> {
     use cbem_core::contract::files as model_files;
-    if !init.join(files::CONFIG).is_file() && init.join(model_files::MANIFEST).is_file() {
-        let m = cbem_core::manifest::Manifest::load(init)?;
+    if !path.join(files::CONFIG).is_file() && path.join(model_files::MANIFEST).is_file() {
+        let m = cbem_core::manifest::Manifest::load(path)?;
         let model: ModelConfig =
             serde_json::from_value(m.config["model"].clone()).map_err(|source| {
                 cbem_core::Error::Json {
-                    path: init.join(model_files::MANIFEST),
+                    path: path.join(model_files::MANIFEST),
                     source,
                 }
             })?;
@@ -56,12 +63,12 @@ pub fn load_init(init: &Path) -> Result<(ModelConfig, VarMap)> {
             .weights
             .as_ref()
             .map_or(model_files::CORE_WEIGHTS, |w| &w.file);
-        let (mut vm, _) = build_model(&model)?;
-        load_weights(&mut vm, &init.join(weights))?;
-        return Ok((model, vm));
+        let (mut vm, core) = build_model(&model)?;
+        load_weights(&mut vm, &path.join(weights))?;
+        return Ok((model, vm, core));
     }
-    let (rc, vm, _) = load_run(init)?;
-    Ok((rc.model, vm))
+    let (rc, vm, core) = load_run(path)?;
+    Ok((rc.model, vm, core))
 }
 
 /// Loads a trained model from a run folder (final weights, else the newest checkpoint).

@@ -1,13 +1,13 @@
 //! Adding CBEM to an exported model folder (`cbem.onnx` + its checksum and provenance).
 
 use crate::cbem_training::load_cbem_run;
-use crate::core_training::load_run;
+use crate::core_training::load_core;
 use crate::error::{Error, Result};
 use crate::finetune::FinetuneRunConfig;
 use crate::run::{files, read_json, Latest};
 use candle_core::Device;
 use cbem_core::contract::files::CBEM_ONNX;
-use cbem_core::contract::{CBEM_INPUTS, CBEM_OUTPUT};
+use cbem_core::contract::{CBEM_INPUTS, CBEM_OUTPUT, CBEM_RIGHT_INPUT};
 use cbem_core::fsutil;
 use cbem_core::manifest::{sha256_file, FileEntry, Manifest};
 use cbem_nn::init::named_vars;
@@ -40,7 +40,7 @@ pub fn export_cbem(run: &Path, model_dir: &Path) -> Result<Manifest> {
     // The folder's core is the one CBEM was trained on, or a fine-tuning of it under this very
     // CBEM run (step 3 of the routine), named by the export's provenance.
     let core_run = finetuned_core(&m, run).unwrap_or(rc.core.clone());
-    let (_, core_vm, _) = load_run(&core_run)?;
+    let (_, core_vm, _) = load_core(&core_run)?;
     let core_vars = named_vars(&core_vm);
     let same = core_vars.len() == shipped.len()
         && core_vars.iter().all(|(k, v)| {
@@ -64,13 +64,17 @@ pub fn export_cbem(run: &Path, model_dir: &Path) -> Result<Manifest> {
         file: CBEM_ONNX.into(),
         sha256: sha256_file(&path)?,
     });
+    let mut inputs = CBEM_INPUTS.to_vec();
+    if rc.cbem.lr_input {
+        inputs.push(CBEM_RIGHT_INPUT);
+    }
     let entry = serde_json::json!({
         "run": run.display().to_string(),
         "core_run": rc.core.display().to_string(),
         "labelled": rc.labelled.display().to_string(),
         "steps": latest.map(|l| l.step),
         "config": serde_json::to_value(&rc).unwrap_or_default(),
-        "inputs": CBEM_INPUTS, "output": CBEM_OUTPUT,
+        "inputs": inputs, "output": CBEM_OUTPUT,
     });
     if !m.provenance.is_object() {
         m.provenance = serde_json::json!({});

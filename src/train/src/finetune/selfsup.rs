@@ -11,15 +11,28 @@ use cbem_nn::cbem::CbemModel;
 use cbem_nn::loss;
 use cbem_nn::model::{CoreModel, CoreOutput};
 
-/// CBEM's trust mask [B, 1, H, W] (1 where score < `threshold`) for the core's final output.
+/// CBEM's trust mask [B, 1, H, W] (1 where score < `threshold`) for the core's final output;
+/// a CBEM with the left-right input gets the core's right-view disparity too.
 pub fn trust_mask(
     cbem: &CbemModel,
+    core: &CoreModel,
     left: &Tensor,
     right: &Tensor,
     out: &CoreOutput,
     threshold: f32,
 ) -> Result<Tensor> {
-    let score = cbem.score(left, right, &out.disp.detach(), &out.sigma.detach())?;
+    let rd = cbem
+        .config()
+        .lr_input
+        .then(|| core.right_disparity(left, right))
+        .transpose()?;
+    let score = cbem.score(
+        left,
+        right,
+        &out.disp.detach(),
+        &out.sigma.detach(),
+        rd.as_ref(),
+    )?;
     Ok(score.detach().lt(threshold as f64)?.to_dtype(DType::F32)?)
 }
 
@@ -61,7 +74,7 @@ pub fn validate(
         let l = plane_tensor(&s.left, &dev)?;
         let r = plane_tensor(&s.right, &dev)?;
         let out = core.forward(&l, &r)?;
-        let m = trust_mask(cbem, &l, &r, &out, threshold)?;
+        let m = trust_mask(cbem, core, &l, &r, &out, threshold)?;
         sum += selfsup_loss(&out, &m)?.to_scalar::<f32>()?;
         kept += loss::mask_fraction(&m)?;
         if let Some(gt) = &s.disp {

@@ -133,7 +133,7 @@ impl Task for FinetuneTask<'_> {
         } else {
             (self.core.forward(&l, &r)?, None)
         };
-        let mask = trust_mask(self.cbem, &l, &r, &out, ft.threshold)?;
+        let mask = trust_mask(self.cbem, self.core, &l, &r, &out, ft.threshold)?;
         let ss = selfsup_loss(&out, &mask)?;
         let mut total = ss.clone();
         if let Some(p) = &parts {
