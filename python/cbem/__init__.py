@@ -123,6 +123,7 @@ class Model:
         tile: Optional[int] = None,
         margin: Optional[int] = None,
         lr_fill: bool = False,
+        upscaled_pass: Optional[str] = None,
     ) -> Tuple[np.ndarray, np.ndarray]:
         """Disparity and error score of a rectified pair.
 
@@ -131,7 +132,8 @@ class Model:
         [0, 1]). Options are those of ``cbem-run infer`` (``None`` keeps its default):
         ``min_disp``/``max_disp`` the search range, ``scales`` (e.g. ``"auto"``, ``1`` or
         ``[1, 2]``), ``wmf_radius`` (0 turns the post-filter off), ``tile`` and ``margin``,
-        ``lr_fill``. ``nodata``: a raw value that marks pixels without data when every band
+        ``lr_fill``, ``upscaled_pass`` (``"full"``, the default, or ``"last"``: the seeded
+        last-stage 2x pass). ``nodata``: a raw value that marks pixels without data when every band
         holds it (alpha 0 does too); they stay out of the statistics and come out
         :data:`INVALID`.
 
@@ -148,6 +150,7 @@ class Model:
             tile=tile,
             margin=margin,
             lr_fill=lr_fill,
+            upscaled_pass=upscaled_pass,
         )
 
     def match_files(

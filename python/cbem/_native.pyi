@@ -40,6 +40,7 @@ class NativeModel:
         tile: Optional[int] = None,
         margin: Optional[int] = None,
         lr_fill: bool = False,
+        upscaled_pass: Optional[str] = None,
     ) -> Tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]: ...
     def match_tile(
         self,
@@ -55,6 +56,7 @@ class NativeModel:
         wmf_radius: Optional[int] = None,
         margin: Optional[int] = None,
         lr_fill: bool = False,
+        upscaled_pass: Optional[str] = None,
     ) -> Tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]: ...
     def match_files(
         self,
@@ -72,6 +74,7 @@ class NativeModel:
         tile: Optional[int] = None,
         margin: Optional[int] = None,
         lr_fill: bool = False,
+        upscaled_pass: Optional[str] = None,
     ) -> str: ...
 
 class TileSink:

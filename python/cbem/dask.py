@@ -67,7 +67,7 @@ def match_scene(
     ``tile``: interior tile side (the unit of work; ``cbem-run infer --tile`` with the same
     value and options writes the same numbers). ``threads``: onnxruntime threads per task.
     ``options``: those of :meth:`cbem.Model.match_files` (``min_disp``, ``max_disp``,
-    ``scales``, ``wmf_radius``, ``margin``, ``lr_fill``).
+    ``scales``, ``wmf_radius``, ``margin``, ``lr_fill``, ``upscaled_pass``).
 
     Returns a report: scene size, tiles, workers, wall seconds and seconds per Mpx.
     """

@@ -13,7 +13,7 @@ use cbem_core::raster::Raster;
 use cbem_runner::error::{Error, Naming, OutputKind, Param, RangeError};
 use cbem_runner::infer::{Job, Matcher, SceneFacts, Settings, Views};
 use cbem_runner::ort::ViewStats;
-use cbem_runner::post::{ScaleChoice, WeightedMedian};
+use cbem_runner::post::{ScaleChoice, UpscaledPass, WeightedMedian};
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray2, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
@@ -175,6 +175,7 @@ fn settings(
     tile: Option<usize>,
     margin: Option<usize>,
     lr_fill: bool,
+    upscaled_pass: Option<&str>,
 ) -> PyResult<Settings> {
     let mut s = Settings {
         range: (min_disp, max_disp),
@@ -192,6 +193,11 @@ fn settings(
     }
     post.lr_support = lr_fill;
     s.post = post.validate().map_err(|e| py_err(py, e))?;
+    if let Some(u) = upscaled_pass {
+        s.upscaled = u
+            .parse::<UpscaledPass>()
+            .map_err(|m| input_err(py, format!("upscaled_pass: {m}")))?;
+    }
     if let Some(sc) = scales {
         let text = if let Ok(v) = sc.extract::<Vec<usize>>() {
             v.iter()
@@ -271,7 +277,7 @@ impl NativeModel {
     }
 
     /// Disparity and score of two arrays; see `cbem.Model.match`.
-    #[pyo3(signature = (left, right, min_disp=None, max_disp=None, scales=None, wmf_radius=None, nodata=None, tile=None, margin=None, lr_fill=false))]
+    #[pyo3(signature = (left, right, min_disp=None, max_disp=None, scales=None, wmf_radius=None, nodata=None, tile=None, margin=None, lr_fill=false, upscaled_pass=None))]
     #[allow(clippy::too_many_arguments)] // the documented keyword arguments, one each
     fn match_arrays<'py>(
         &self,
@@ -286,9 +292,18 @@ impl NativeModel {
         tile: Option<usize>,
         margin: Option<usize>,
         lr_fill: bool,
+        upscaled_pass: Option<&str>,
     ) -> PyResult<Pair<'py>> {
         let s = settings(
-            py, min_disp, max_disp, scales, wmf_radius, tile, margin, lr_fill,
+            py,
+            min_disp,
+            max_disp,
+            scales,
+            wmf_radius,
+            tile,
+            margin,
+            lr_fill,
+            upscaled_pass,
         )?;
         let l = raster_of(py, "left", left)?;
         let r = raster_of(py, "right", right)?;
@@ -312,7 +327,7 @@ impl NativeModel {
 
     /// One tile of a scene whose facts were scanned before (see `scan_scene`); see
     /// `cbem.dask.match_scene`.
-    #[pyo3(signature = (left, right, facts, cols, rows, tile, min_disp=None, max_disp=None, scales=None, wmf_radius=None, margin=None, lr_fill=false))]
+    #[pyo3(signature = (left, right, facts, cols, rows, tile, min_disp=None, max_disp=None, scales=None, wmf_radius=None, margin=None, lr_fill=false, upscaled_pass=None))]
     #[allow(clippy::too_many_arguments)] // the documented keyword arguments, one each
     fn match_tile<'py>(
         &self,
@@ -329,6 +344,7 @@ impl NativeModel {
         wmf_radius: Option<usize>,
         margin: Option<usize>,
         lr_fill: bool,
+        upscaled_pass: Option<&str>,
     ) -> PyResult<Pair<'py>> {
         let s = settings(
             py,
@@ -339,6 +355,7 @@ impl NativeModel {
             Some(tile),
             margin,
             lr_fill,
+            upscaled_pass,
         )?;
         let f = facts.scene();
         let run = || -> cbem_runner::Result<_> {
@@ -351,7 +368,7 @@ impl NativeModel {
     }
 
     /// Runs `cbem-run infer` on files; returns the report as a JSON text.
-    #[pyo3(signature = (left, right, out, score=None, preview=None, right_out=None, lr_mask=None, min_disp=None, max_disp=None, scales=None, wmf_radius=None, tile=None, margin=None, lr_fill=false))]
+    #[pyo3(signature = (left, right, out, score=None, preview=None, right_out=None, lr_mask=None, min_disp=None, max_disp=None, scales=None, wmf_radius=None, tile=None, margin=None, lr_fill=false, upscaled_pass=None))]
     #[allow(clippy::too_many_arguments)] // the documented keyword arguments, one each
     fn match_files(
         &self,
@@ -370,9 +387,18 @@ impl NativeModel {
         tile: Option<usize>,
         margin: Option<usize>,
         lr_fill: bool,
+        upscaled_pass: Option<&str>,
     ) -> PyResult<String> {
         let settings = settings(
-            py, min_disp, max_disp, scales, wmf_radius, tile, margin, lr_fill,
+            py,
+            min_disp,
+            max_disp,
+            scales,
+            wmf_radius,
+            tile,
+            margin,
+            lr_fill,
+            upscaled_pass,
         )?;
         let job = Job {
             model: self.path.clone(),

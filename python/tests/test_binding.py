@@ -24,8 +24,9 @@ def model():
         (("--scales", "1", "--wmf-radius", "0"), {"scales": 1, "wmf_radius": 0}),
         (("--tile", "128", "--margin", "64", "--min-disp", "-40", "--max-disp", "24"),
          {"tile": 128, "margin": 64, "min_disp": -40, "max_disp": 24}),
+        (("--upscaled-pass", "last"), {"upscaled_pass": "last"}),
     ],
-    ids=["default", "raw-single-scale", "tiled-shifted-range"],
+    ids=["default", "raw-single-scale", "tiled-shifted-range", "seeded-2x-pass"],
 )
 def test_match_equals_cbem_run(model, pair, cbem_run, tmp_path, flags, options):
     left, right = pair
@@ -112,6 +113,8 @@ def test_bad_options_raise_input_error(model, pair):
         model.match(l, r, scales=7)
     with pytest.raises(cbem.InputError, match="wmf_radius"):
         model.match(l, r, wmf_radius=10_000)
+    with pytest.raises(cbem.InputError, match="upscaled_pass"):
+        model.match(l, r, upscaled_pass="half")
 
 
 def test_missing_files_raise_file_error(pair, tmp_path):
