@@ -18,7 +18,7 @@ use cbem_train::cbem_training::{
 };
 use cbem_train::core_training::{load_core, load_run};
 use cbem_train::export::export_cbem;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 fn run_config(core: &Path, labelled: &Path) -> CbemRunConfig {
     CbemRunConfig {
@@ -36,6 +36,18 @@ fn run_config(core: &Path, labelled: &Path) -> CbemRunConfig {
     }
 }
 
+/// Under `t`: an untrained tiny core run (`core/`, seed `seed`), its exported model folder
+/// (`model/`) and two labelled city-b pairs of 64 px (`labelled/`).
+fn tiny_core_and_labels(t: &Path, seed: u64) -> (PathBuf, PathBuf, PathBuf) {
+    let (core, model_dir, labelled) = (t.join("core"), t.join("model"), t.join("labelled"));
+    write_untrained_run(&core, "tiny", seed).unwrap();
+    cbem_train::export::export_run(&core, &model_dir, "tiny").unwrap();
+    let mut synth = cbem_core::synth::domain("city-b").unwrap();
+    synth.size = 64;
+    cbem_core::synth::write_us3d(&labelled, &synth, 1, 2, "SYN").unwrap();
+    (core, model_dir, labelled)
+}
+
 fn train_lines(run: &Path) -> usize {
     std::fs::read_to_string(run.join("log.jsonl"))
         .unwrap()
@@ -48,14 +60,8 @@ fn train_lines(run: &Path) -> usize {
 fn cbem_trains_resumes_exports_and_matches_its_graph() {
     let tmp = tempfile::tempdir().unwrap();
     let t = tmp.path();
-    let (core, model_dir) = (t.join("core"), t.join("model"));
-    write_untrained_run(&core, "tiny", 7).unwrap();
-    cbem_train::export::export_run(&core, &model_dir, "tiny").unwrap();
+    let (core, model_dir, labelled) = tiny_core_and_labels(t, 7);
     let core_sha = Manifest::load(&model_dir).unwrap().core.sha256;
-    let labelled = t.join("labelled");
-    let mut synth = cbem_core::synth::domain("city-b").unwrap();
-    synth.size = 64;
-    cbem_core::synth::write_us3d(&labelled, &synth, 1, 2, "SYN").unwrap();
     let rc = run_config(&core, &labelled);
 
     let (a, b) = (t.join("cbem_a"), t.join("cbem_b"));
@@ -151,13 +157,7 @@ fn cbem_trains_resumes_exports_and_matches_its_graph() {
 fn cbem_with_the_lr_input_trains_on_a_model_folder_and_the_runner_feeds_it() {
     let tmp = tempfile::tempdir().unwrap();
     let t = tmp.path();
-    let (core, model_dir) = (t.join("core"), t.join("model"));
-    write_untrained_run(&core, "tiny", 9).unwrap();
-    cbem_train::export::export_run(&core, &model_dir, "tiny").unwrap();
-    let labelled = t.join("labelled");
-    let mut synth = cbem_core::synth::domain("city-b").unwrap();
-    synth.size = 64;
-    cbem_core::synth::write_us3d(&labelled, &synth, 1, 2, "SYN").unwrap();
+    let (_, model_dir, labelled) = tiny_core_and_labels(t, 9);
     let mut rc = run_config(&model_dir, &labelled);
     rc.cbem.lr_input = true;
     rc.train.steps = 2;
