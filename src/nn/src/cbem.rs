@@ -216,9 +216,18 @@ impl CbemModel {
         let fe = enc(g, &self.enc_e, e_lr)?;
         let s = g.mul_scalar(sigma, scale);
         let mut parts = vec![fe, enc(g, &self.enc_s, &s)?];
-        if let (Some(el), Some(t)) = (&self.enc_lr, lr) {
-            let t = g.mul_scalar(t, scale);
-            parts.push(enc(g, el, &t)?);
+        match (&self.enc_lr, lr) {
+            (Some(el), Some(t)) => {
+                let t = g.mul_scalar(t, scale);
+                parts.push(enc(g, el, &t)?);
+            }
+            (None, None) => {}
+            (have, _) => {
+                return Err(cbem_export::Error::Graph(format!(
+                    "this CBEM {} the left-right distance",
+                    if have.is_some() { "needs" } else { "takes no" }
+                )))
+            }
         }
         let refs: Vec<&str> = parts.iter().map(String::as_str).collect();
         let cat = g.concat(&refs, 1);
