@@ -410,6 +410,7 @@ impl NativeModel {
             lr_mask,
             preview,
             settings,
+            conv3d: Default::default(),
         };
         let report = py
             .detach(|| {

@@ -3,8 +3,8 @@
 //!   files in the import graph; a `mod.rs` re-exporting a child counts as importing it, so a
 //!   child that imports through its parent's re-exports closes a cycle);
 //! - library files stay under 800 lines;
-//! - the runner, the Python binding and the candle-free core never depend on candle or on the
-//!   crates built on it.
+//! - the runner, the Python binding and the candle-free core and convolution kernels never
+//!   depend on candle or on the crates built on it.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -15,6 +15,7 @@ const MAX_FILE_LINES: usize = 800;
 /// The source folders of the workspace's crates, relative to the repository root.
 const CRATES: &[&str] = &[
     "src/core/src",
+    "src/conv/src",
     "src/kernels/src",
     "export/src",
     "src/nn/src",
@@ -353,7 +354,7 @@ fn the_runner_and_the_core_never_depend_on_candle() {
         "cbem-train",
         "cbem",
     ];
-    for krate in ["runner", "src/core", "python"] {
+    for krate in ["runner", "src/core", "src/conv", "python"] {
         let deps = dependencies(&root.join(krate).join("Cargo.toml"));
         assert!(!deps.is_empty(), "{krate}: no dependencies parsed");
         let bad: Vec<_> = deps
@@ -362,8 +363,13 @@ fn the_runner_and_the_core_never_depend_on_candle() {
             .collect();
         assert!(bad.is_empty(), "{krate} depends on {bad:?}");
     }
-    // and the runner's only project dependency is the core
+    // and the runner's only project dependencies are the core and the convolution kernels
     let runner = dependencies(&root.join("runner/Cargo.toml"));
     let project: Vec<_> = runner.iter().filter(|d| d.starts_with("cbem")).collect();
-    assert_eq!(project, ["cbem-core"]);
+    assert_eq!(project, ["cbem-core", "cbem-conv"]);
+    let conv = dependencies(&root.join("src/conv/Cargo.toml"));
+    assert!(
+        !conv.iter().any(|d| d.starts_with("cbem")),
+        "cbem-conv depends on {conv:?}"
+    );
 }

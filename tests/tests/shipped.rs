@@ -213,3 +213,50 @@ fn shipped_core_graphs_are_this_builds_emission() {
         );
     }
 }
+
+/// How far the runner's 3-D convolution kernel (`--conv3d cbem`) may move `models/default`'s
+/// disparity from onnxruntime's Conv: both sum the same products in float32, in another order
+/// (register blocks against im2col + SGEMM), and three soft-argmin stages pass the rounding on.
+/// Measured on a 1024 px window: 7.7e-4 px at most, 7e-6 on average. A wrong tap, pad or
+/// weight layout moves disparities by pixels.
+const KERNEL_PARITY_MAX_PX: f32 = 2e-3;
+const KERNEL_PARITY_MEAN_PX: f64 = 1e-4;
+
+#[test]
+fn the_runners_conv3d_kernel_matches_onnxruntimes_conv_on_the_default_model() {
+    use cbem_runner::ort::Conv3dKernel;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = root.join("models/default");
+    let lib = cbem_runner::ort::locate(None)
+        .unwrap_or_else(|e| panic!("{e} (run scripts/setup-ort.sh first)"));
+    let env = cbem_runner::ort::init(&lib).unwrap();
+    let mut ours = Engine::load_with(&env, &dir, 2, Conv3dKernel::Cbem).unwrap();
+    let mut theirs = Engine::load_with(&env, &dir, 2, Conv3dKernel::Onnxruntime).unwrap();
+    // the aggregation's stride-1 3x3x3 convolutions: 1x1x1 and strided ones stay onnxruntime's
+    assert!(ours.conv3d_nodes() >= 20, "{} nodes", ours.conv3d_nodes());
+    assert_eq!(theirs.conv3d_nodes(), 0);
+    let pairs = cbem_core::dataset::list_pairs(
+        &root.join("samples/city-c"),
+        cbem_core::dataset::Format::Us3d,
+    )
+    .unwrap();
+    let s = cbem_core::dataset::load_sample(&pairs[0]).unwrap();
+    let (l, r) = (&s.left, &s.right);
+    let (a, sa) = ours.core(l, r, None).unwrap();
+    let (b, sb) = theirs.core(l, r, None).unwrap();
+    let diff = |x: &[f32], y: &[f32]| {
+        let d: Vec<f32> = x.iter().zip(y).map(|(p, q)| (p - q).abs()).collect();
+        let mean = d.iter().map(|&v| v as f64).sum::<f64>() / d.len() as f64;
+        (d.into_iter().fold(0.0f32, f32::max), mean)
+    };
+    let (max, mean) = diff(&a.data, &b.data);
+    let (smax, _) = diff(&sa.data, &sb.data);
+    eprintln!(
+        "conv3d kernel on {} nodes vs onnxruntime: disparity max {max:.2e}, mean {mean:.2e}; \
+         sigma max {smax:.2e}",
+        ours.conv3d_nodes()
+    );
+    assert!(max <= KERNEL_PARITY_MAX_PX, "max {max}");
+    assert!(mean <= KERNEL_PARITY_MEAN_PX, "mean {mean}");
+    assert!(smax <= KERNEL_PARITY_MAX_PX, "sigma max {smax}");
+}

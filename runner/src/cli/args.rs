@@ -2,6 +2,7 @@
 
 use super::dev;
 use crate::infer::{SceneStats, DEFAULT_MARGIN, DEFAULT_TILE};
+use crate::ort::Conv3dKernel;
 use crate::post::{ScaleChoice, UpscaledPass, WeightedMedian};
 use cbem_core::cli::FormatArg;
 use clap::{Args, Parser, Subcommand};
@@ -27,6 +28,16 @@ pub struct Cli {
     /// onnxruntime intra-op threads (default: all available cores).
     #[arg(long, global = true, value_name = "N", help_heading = "Global options")]
     pub threads: Option<usize>,
+    /// Which kernel runs the models' 3-D convolutions: onnxruntime (its own Conv) or cbem (the
+    /// project's, as an onnxruntime custom operator; about 3 % faster, more memory).
+    #[arg(
+        long,
+        global = true,
+        value_name = "KERNEL",
+        default_value = "onnxruntime",
+        help_heading = "Global options"
+    )]
+    pub conv3d: Conv3dKernel,
     /// Print one JSON document on stdout instead of text.
     #[arg(long, global = true, help_heading = "Global options")]
     pub json: bool,

@@ -5,6 +5,7 @@ use super::dev;
 use crate::error::{Error, Param, ParamProblem, Result};
 use crate::eval::{EvalJob, EvalSummary};
 use crate::infer::{InferReport, Job, Settings};
+use crate::ort::Conv3dKernel;
 use crate::post::WeightedMedian;
 use cbem_core::dataset::Format;
 use serde::Serialize;
@@ -16,14 +17,14 @@ pub fn run(cli: Cli) -> Result<()> {
     let ort_lib = cli.ort_lib.as_deref();
     match cli.command {
         Command::Infer(a) => {
-            let report = infer(&a, ort_lib, threads, !cli.json)?;
+            let report = infer(&a, ort_lib, (threads, cli.conv3d), !cli.json)?;
             for w in &report.warnings {
                 eprintln!("warning: {w}");
             }
             print_report(&report, cli.json, InferReport::text)
         }
         Command::Eval(a) => {
-            let report = eval(&a, ort_lib, threads, !cli.json)?;
+            let report = eval(&a, ort_lib, (threads, cli.conv3d), !cli.json)?;
             print_report(&report, cli.json, EvalSummary::text)
         }
         Command::Dev(d) => dev::run(&d, ort_lib, threads),
@@ -91,7 +92,7 @@ impl PostArgs {
 pub fn infer(
     a: &InferArgs,
     ort_lib: Option<&Path>,
-    threads: usize,
+    (threads, conv3d): (usize, Conv3dKernel),
     progress: bool,
 ) -> Result<InferReport> {
     let job = Job {
@@ -113,6 +114,7 @@ pub fn infer(
             upscaled: a.upscaled_pass,
             progress,
         },
+        conv3d,
     };
     crate::infer::infer(&job, ort_lib, threads)
 }
@@ -121,7 +123,7 @@ pub fn infer(
 pub fn eval(
     a: &EvalArgs,
     ort_lib: Option<&Path>,
-    threads: usize,
+    (threads, conv3d): (usize, Conv3dKernel),
     progress: bool,
 ) -> Result<EvalSummary> {
     let format: Format = a.format.format();
@@ -139,6 +141,7 @@ pub fn eval(
         post,
         progress,
         lr_baseline: a.lr_baseline,
+        conv3d,
     };
     crate::eval::eval(&job, ort_lib, threads)
 }

@@ -4,7 +4,7 @@
 use super::report::{mean_finite, mpx_per_s, EvalSummary, ScoreQuality};
 use crate::error::{Error, OutputKind, RangeError, Result};
 use crate::infer::job::check_output_parent;
-use crate::ort::{self, Engine};
+use crate::ort::{self, Conv3dKernel, Engine};
 use crate::post::lr::lr_distance;
 use crate::post::{fusion, ScaleChoice, UpscaledPass, WeightedMedian};
 use crate::preview;
@@ -45,6 +45,8 @@ pub struct EvalJob {
     pub progress: bool,
     /// Also score the errors by the plain left-right check (one more model pass per pair).
     pub lr_baseline: bool,
+    /// Which kernel runs the 3-D convolutions.
+    pub conv3d: Conv3dKernel,
 }
 
 use cbem_core::metrics::disparity::HIGHEST_FRACTION;
@@ -97,7 +99,7 @@ pub fn eval(job: &EvalJob, ort_lib: Option<&Path>, threads: usize) -> Result<Eva
     let t = Instant::now();
     let lib = ort::locate(ort_lib)?;
     let env = ort::init(&lib)?;
-    let mut engine = Engine::load(&env, &job.model, threads)?;
+    let mut engine = Engine::load_with(&env, &job.model, threads, job.conv3d)?;
     engine.set_seeded_upscale(job.upscaled == UpscaledPass::Last)?;
     let mut post = job.post;
     // score votes need a CBEM score; the report says what was applied

@@ -1,6 +1,7 @@
 //! What `infer` is asked to do, and the checks that a job fits together before any expensive work.
 
 use crate::error::{Error, OutputKind, OutputProblem, Param, ParamProblem, RangeError, Result};
+use crate::ort::Conv3dKernel;
 use crate::post::{ScaleChoice, UpscaledPass, WeightedMedian};
 use std::path::{Path, PathBuf};
 
@@ -80,6 +81,9 @@ pub struct Job {
     pub preview: Option<PathBuf>,
     /// How the scene is matched.
     pub settings: Settings,
+    /// Which kernel runs the 3-D convolutions (a load-time choice: [`crate::infer::infer`]
+    /// loads the model with it; a loaded [`crate::infer::Matcher`] keeps its own).
+    pub conv3d: Conv3dKernel,
 }
 
 impl Job {

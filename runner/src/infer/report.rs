@@ -1,6 +1,6 @@
 //! What `infer` did, as the text or JSON report.
 
-use crate::ort::ViewStats;
+use crate::ort::{Conv3dKernel, ViewStats};
 use crate::post::{fusion, WeightedMedian};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -27,6 +27,8 @@ pub struct InferReport {
     pub ort_lib: PathBuf,
     /// Intra-op threads.
     pub threads: usize,
+    /// Which kernel ran the 3-D convolutions.
+    pub conv3d: Conv3dKernel,
     /// Image width.
     pub width: usize,
     /// Image height.

@@ -13,7 +13,7 @@ use super::plan::{run_tile, Interior, Plan};
 use super::report::{InferReport, InferTimings};
 use super::thumb::Thumb;
 use crate::error::{Param, ParamProblem, RangeError, Result};
-use crate::ort::{self, Engine, ViewStats};
+use crate::ort::{self, Conv3dKernel, Engine, ViewStats};
 use crate::post::{fusion, WeightedMedian};
 use cbem_core::contract::{sanitize, INVALID_DISP};
 use cbem_core::io::tiff::{ScanStats, Source};
@@ -240,6 +240,7 @@ pub struct Matcher {
     engine: Engine,
     model: PathBuf,
     threads: usize,
+    conv3d: Conv3dKernel,
     load_ms: f64,
 }
 
@@ -258,16 +259,27 @@ impl Matcher {
     /// Loads the model folder with the onnxruntime library at `ort_lib` (None: the default
     /// lookup, see [`ort::locate`]) on `threads` intra-op threads.
     pub fn load(model: &Path, ort_lib: Option<&Path>, threads: usize) -> Result<Matcher> {
+        Self::load_with(model, ort_lib, threads, Conv3dKernel::default())
+    }
+
+    /// [`Matcher::load`] with the 3-D convolutions on `conv3d`.
+    pub fn load_with(
+        model: &Path,
+        ort_lib: Option<&Path>,
+        threads: usize,
+        conv3d: Conv3dKernel,
+    ) -> Result<Matcher> {
         let t = Instant::now();
         let lib = ort::locate(ort_lib)?;
         let env = ort::init(&lib)?;
-        let engine = Engine::load(&env, model, threads)?;
+        let engine = Engine::load_with(&env, model, threads, conv3d)?;
         Ok(Matcher {
             lib,
             _env: env,
             engine,
             model: model.to_path_buf(),
             threads,
+            conv3d,
             load_ms: ms_since(t),
         })
     }
@@ -371,6 +383,7 @@ impl Matcher {
             lr_mask: None,
             preview: None,
             settings: settings.clone(),
+            conv3d: self.conv3d,
         };
         let done = self.finished(size, scene, timings, views.warnings(None));
         let report = report(&job, &setup, done);
@@ -480,6 +493,7 @@ impl Matcher {
             warnings,
             lib: self.lib.clone(),
             threads: self.threads,
+            conv3d: self.conv3d,
             size,
             runs: scene.runs,
             fused_tiles: scene.fused_tiles,
@@ -605,7 +619,7 @@ pub fn infer(job: &Job, ort_lib: Option<&Path>, threads: usize) -> Result<InferR
     let t = Instant::now();
     let views = Views::open(&job.left, &job.right)?;
     let read_ms = ms_since(t);
-    let mut m = Matcher::load(&job.model, ort_lib, threads)?;
+    let mut m = Matcher::load_with(&job.model, ort_lib, threads, job.conv3d)?;
     let load_ms = m.load_ms;
     m.infer_views(job, views, read_ms, load_ms)
 }
@@ -615,6 +629,7 @@ struct Finished {
     warnings: Vec<String>,
     lib: ort::Located,
     threads: usize,
+    conv3d: Conv3dKernel,
     size: (usize, usize),
     runs: usize,
     fused_tiles: usize,
@@ -630,6 +645,7 @@ fn report(job: &Job, setup: &Setup, run: Finished) -> InferReport {
         model: job.model.clone(),
         ort_lib: run.lib.path,
         threads: run.threads,
+        conv3d: run.conv3d,
         width: w,
         height: h,
         out: job.out.clone(),

@@ -1,7 +1,9 @@
 //! One loaded model: its manifest and the onnxruntime sessions on its core and CBEM graphs.
 
 use super::contract::{check_cbem, check_core, check_core_last};
+use super::conv_op::{Conv3dOp, DOMAIN};
 use super::folder::check_sha;
+use super::rewrite::retarget_conv3d;
 use crate::error::{Error, Result};
 use cbem_core::contract::{
     CBEM_INPUTS, CBEM_OUTPUT, CBEM_RIGHT_INPUT, CORE_INPUTS, CORE_OUTPUTS, SEED_INPUTS,
@@ -9,6 +11,7 @@ use cbem_core::contract::{
 };
 use cbem_core::manifest::Manifest;
 use cbem_core::plane::Plane;
+use ort::operator::OperatorDomain;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 use ort::value::TensorRef;
@@ -33,6 +36,8 @@ pub struct Engine {
     cbem: Option<Session>,
     /// Whether the CBEM graph takes the right view's disparity (its left-right input).
     cbem_takes_right: bool,
+    /// How many of the core graph's convolutions run on the project's kernel.
+    conv3d_nodes: usize,
     /// The seeded last-stage graph, when the folder has one.
     last: Option<Session>,
     /// Whether upscaled runs use [`Engine::core_last`] (docs/DESIGN.md §8).
@@ -51,19 +56,69 @@ enum Graph<'a> {
     Last(&'a Plane, &'a Plane),
 }
 
+/// Which kernel runs the graphs' 3-D convolutions (docs/DESIGN.md §8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Conv3dKernel {
+    /// onnxruntime's own Conv (the default: the other is only about 3 % faster, docs/DESIGN.md §8).
+    #[default]
+    Onnxruntime,
+    /// The project's own (`cbem-conv`), as an onnxruntime custom operator: eligible Conv nodes
+    /// are retargeted when a graph is loaded; the model files stay standard ONNX.
+    Cbem,
+}
+
+impl std::str::FromStr for Conv3dKernel {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "cbem" => Ok(Conv3dKernel::Cbem),
+            "onnxruntime" => Ok(Conv3dKernel::Onnxruntime),
+            _ => Err(format!("expected cbem or onnxruntime, got {s:?}")),
+        }
+    }
+}
+
+/// The custom operator domain for [`Conv3dKernel::Cbem`], its kernels sized for `threads` (one
+/// per session, which keeps it alive).
+fn conv_domain(threads: usize) -> Result<OperatorDomain> {
+    let ctx = || "registering the 3-D convolution operator".to_string();
+    let op = Conv3dOp::new(threads);
+    let domain = OperatorDomain::new(DOMAIN)
+        .and_then(|d| d.add(op))
+        .map_err(|e| Error::ort(ctx(), e))?;
+    Ok(domain)
+}
+
 /// One onnxruntime session with the runner's settings: full graph optimisation, `threads`
 /// intra-op threads, one inter-op thread, and no memory pattern: the pattern is planned per input
 /// shape and kept, and tiles come in several shapes (border tiles, upscaled sub-windows), so it
-/// only added peak memory (-22 % peak RSS without it, same speed; docs/DESIGN.md §8).
+/// only added peak memory (-22 % peak RSS without it, same speed; docs/DESIGN.md §8). With
+/// [`Conv3dKernel::Cbem`] the graph's eligible 3-D convolutions run on the runner's kernel
+/// ([`super::rewrite`]); the second value counts them.
 fn build_session(
     env: &ort::environment::Environment,
     dir: &Path,
     file: &Path,
     name: &str,
     threads: usize,
-) -> Result<Session> {
+    conv: Conv3dKernel,
+) -> Result<(Session, usize)> {
     let ctx = || format!("model {}: building the onnxruntime session", dir.display());
-    Session::builder(env)
+    let loading = || format!("model {}: loading {name}", dir.display());
+    let bytes = std::fs::read(file).map_err(|source| Error::Io {
+        path: file.to_path_buf(),
+        source,
+    })?;
+    let retargeted = match conv {
+        Conv3dKernel::Cbem => {
+            let r =
+                retarget_conv3d(&bytes).map_err(|e| Error::model(dir, format!("{name}: {e}")))?;
+            (r.nodes > 0).then_some((r.bytes, r.nodes))
+        }
+        Conv3dKernel::Onnxruntime => None,
+    };
+    let mut b = Session::builder(env)
         .and_then(|b| {
             b.with_optimization_level(GraphOptimizationLevel::Level3)
                 .map_err(ort::Error::<()>::from)
@@ -74,9 +129,24 @@ fn build_session(
         })
         .and_then(|b| b.with_inter_threads(1).map_err(ort::Error::<()>::from))
         .and_then(|b| b.with_memory_pattern(false).map_err(ort::Error::<()>::from))
-        .map_err(|e| Error::ort(ctx(), e))?
-        .commit_from_file(file)
-        .map_err(|e| Error::ort(format!("model {}: loading {name}", dir.display()), e))
+        .map_err(|e| Error::ort(ctx(), e))?;
+    match retargeted {
+        Some((bytes, nodes)) => {
+            b = b
+                .with_operators(conv_domain(threads)?)
+                .map_err(|e| Error::ort(ctx(), ort::Error::<()>::from(e)))?;
+            let s = b
+                .commit_from_memory(&bytes)
+                .map_err(|e| Error::ort(loading(), e))?;
+            Ok((s, nodes))
+        }
+        None => {
+            let s = b
+                .commit_from_memory(&bytes)
+                .map_err(|e| Error::ort(loading(), e))?;
+            Ok((s, 0))
+        }
+    }
 }
 
 /// Run options with onnxruntime's arena shrinkage on for the CPU arena.
@@ -97,7 +167,18 @@ fn tensor<'a>(p: &'a Plane, shape: [usize; 4], what: &str) -> Result<TensorRef<'
 impl Engine {
     /// Reads `dir/model.json`, checks the listed files' sha256, builds the session with `threads`
     /// intra-op threads and full graph optimisation, and checks the graph against the contract.
+    /// 3-D convolutions run on [`Conv3dKernel::default`].
     pub fn load(env: &ort::environment::Environment, dir: &Path, threads: usize) -> Result<Self> {
+        Self::load_with(env, dir, threads, Conv3dKernel::default())
+    }
+
+    /// [`Engine::load`] with the 3-D convolutions on `conv`.
+    pub fn load_with(
+        env: &ort::environment::Environment,
+        dir: &Path,
+        threads: usize,
+        conv: Conv3dKernel,
+    ) -> Result<Self> {
         if !dir.is_dir() {
             return Err(Error::model(dir, "folder does not exist"));
         }
@@ -106,13 +187,14 @@ impl Engine {
         // Only the graphs are hashed: they are the files the runner reads, and the candle
         // weights that `Manifest::verify` would also hash can be hundreds of MB.
         let core = check_sha(dir, &manifest.core)?;
-        let session = build_session(env, dir, &core, &manifest.core.file, threads)?;
+        let (session, conv3d_nodes) =
+            build_session(env, dir, &core, &manifest.core.file, threads, conv)?;
         let has_stats = check_core(dir, &session)?;
         let (cbem, cbem_takes_right) = match &manifest.cbem {
             None => (None, false),
             Some(entry) => {
                 let file = check_sha(dir, entry)?;
-                let cb = build_session(env, dir, &file, &entry.file, threads)?;
+                let (cb, _) = build_session(env, dir, &file, &entry.file, threads, conv)?;
                 let takes_right = check_cbem(dir, &cb)?;
                 (Some(cb), takes_right)
             }
@@ -121,7 +203,7 @@ impl Engine {
             None => None,
             Some(entry) => {
                 let file = check_sha(dir, entry)?;
-                let s = build_session(env, dir, &file, &entry.file, threads)?;
+                let (s, _) = build_session(env, dir, &file, &entry.file, threads, conv)?;
                 check_core_last(dir, &s)?;
                 Some(s)
             }
@@ -133,10 +215,17 @@ impl Engine {
             has_stats,
             cbem,
             cbem_takes_right,
+            conv3d_nodes,
             last,
             seeded_upscale: false,
             shrink: shrinking_run_options()?,
         })
+    }
+
+    /// How many of the core graph's 3-D convolutions run on the project's kernel
+    /// ([`Conv3dKernel::Cbem`]; 0 with onnxruntime's).
+    pub fn conv3d_nodes(&self) -> usize {
+        self.conv3d_nodes
     }
 
     /// Whether the model has the seeded last-stage graph.

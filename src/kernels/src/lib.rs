@@ -9,8 +9,6 @@
 
 #![warn(missing_docs)]
 
-mod engine;
-mod micro;
 mod ops;
 mod pointwise;
 

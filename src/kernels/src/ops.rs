@@ -2,11 +2,11 @@
 //! gradient, weight gradient) are each other's gradients, so every `bwd` is built from the
 //! same three ops and the graph stays differentiable however often it is differentiated.
 
-use crate::engine::{self, Elem, Geom};
 use candle_core::{
     backend::BackendStorage, bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result,
     Shape, Tensor,
 };
+use cbem_conv::{self as engine, Elem, Geom};
 
 /// Strides, padding and groups shared by a convolution and its gradients. `rank` is 4 for
 /// NCHW (depth is 1 internally) and 5 for NCDHW.

@@ -2,11 +2,14 @@
 //! the `gemm` crate. Everything is expressed as a 3-D convolution on NCDHW data; 2-D callers
 //! use a depth of 1.
 
+use crate::geom::{num_threads, Geom, Parallel, SyncPtr};
+use crate::implicit::{
+    conv_fwd_implicit, conv_fwd_implicit_on, data_as_forward, rows_per_item, Padded,
+};
 use crate::micro::{self, BLayout, Mat};
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 use std::any::TypeId;
-use std::sync::OnceLock;
 
 /// Scalar types the kernels run on (f32 for speed, f64 for finite-difference checks).
 pub trait Elem:
@@ -34,69 +37,6 @@ impl Elem for f64 {
     const ONE: Self = 1.0;
 }
 
-/// Full geometry of one convolution, in forward-convolution terms: `i` is the input (x)
-/// spatial size, `o` the output (y) size, weights are `[cout, cin / groups, k..]`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) struct Geom {
-    pub n: usize,
-    pub cin: usize,
-    pub cout: usize,
-    pub groups: usize,
-    pub i: [usize; 3],
-    pub o: [usize; 3],
-    pub k: [usize; 3],
-    pub s: [usize; 3],
-    pub p: [usize; 3],
-}
-
-impl Geom {
-    pub fn cin_g(&self) -> usize {
-        self.cin / self.groups
-    }
-    pub fn cout_g(&self) -> usize {
-        self.cout / self.groups
-    }
-    pub fn kvol(&self) -> usize {
-        self.k.iter().product()
-    }
-    /// Columns of the per-group weight matrix (= rows of the im2col buffer).
-    pub fn kc(&self) -> usize {
-        self.cin_g() * self.kvol()
-    }
-    pub fn isz(&self) -> usize {
-        self.i.iter().product()
-    }
-    pub fn osz(&self) -> usize {
-        self.o.iter().product()
-    }
-    /// Output rows, i.e. (depth, height) pairs; tiles are ranges of these.
-    fn rows(&self) -> usize {
-        self.o[0] * self.o[1]
-    }
-    /// Rows per tile so that a `krows x tile` buffer stays near the L2-sized budget.
-    fn rows_per_tile(&self, krows: usize, elem: usize) -> usize {
-        let cols = tile_bytes() / (krows * elem).max(1);
-        (cols / self.o[2].max(1)).clamp(1, self.rows().max(1))
-    }
-}
-
-/// Tile budget in bytes. Overridable with `CBEM_KERNELS_TILE_KB` because the best value
-/// depends on the cache sizes of the machine; the default fits a per-core L2 of 1-2 MB.
-fn tile_bytes() -> usize {
-    static V: OnceLock<usize> = OnceLock::new();
-    *V.get_or_init(|| {
-        std::env::var("CBEM_KERNELS_TILE_KB")
-            .ok()
-            .and_then(|s| s.parse::<usize>().ok())
-            .filter(|&v| v > 0)
-            .map_or(768 << 10, |kb| kb << 10)
-    })
-}
-
-fn num_threads() -> usize {
-    candle_core::utils::get_num_threads().max(1)
-}
-
 /// `s` as f32 when `T` is f32 and a register-blocked kernel (AVX-512 or AVX2) is available.
 fn fast_f32<T: Elem>(s: &[T]) -> Option<&[f32]> {
     if TypeId::of::<T>() == TypeId::of::<f32>() && micro::enabled() {
@@ -113,18 +53,6 @@ fn from_f32<T: Elem>(v: Vec<f32>) -> Vec<T> {
     let mut v = std::mem::ManuallyDrop::new(v);
     // SAFETY: T is f32, so layout, length and capacity carry over unchanged.
     unsafe { Vec::from_raw_parts(v.as_mut_ptr().cast::<T>(), v.len(), v.capacity()) }
-}
-
-/// Raw pointer that rayon tasks may share; every task writes a disjoint region.
-#[derive(Clone, Copy)]
-struct SyncPtr<T>(*mut T);
-unsafe impl<T> Send for SyncPtr<T> {}
-unsafe impl<T> Sync for SyncPtr<T> {}
-impl<T> SyncPtr<T> {
-    // A method (not field access) so closures capture the whole Sync wrapper.
-    fn get(self) -> *mut T {
-        self.0
-    }
 }
 
 /// Output positions `o` along one axis whose input tap `o*s + k - p` lies in `[0, i)`.
@@ -256,7 +184,7 @@ fn col2im<T: Elem>(g: &Geom, x: &mut [T], nch: usize, t: Tile, col: &[T]) {
 }
 
 /// Forward convolution: `y[n, co] = b[co] + sum w[co, ci, k] * x[n, ci, o*s + k - p]`.
-pub(crate) fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: Option<&[T]>) -> Vec<T> {
+pub fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: Option<&[T]>) -> Vec<T> {
     if let (Some(xf), Some(wf)) = (fast_f32(x), fast_f32(w)) {
         return from_f32(conv_fwd_implicit(g, xf, wf, b.and_then(fast_f32)));
     }
@@ -320,7 +248,7 @@ pub(crate) fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: Option<&[T]>) -> 
 /// Input gradient of [`conv_fwd`] (= transposed convolution of `dy` with the same weights),
 /// plus an optional per-input-channel bias (the transposed convolution's own bias).
 /// Each task owns a disjoint range of input channels, so col2im needs no synchronisation.
-pub(crate) fn conv_bwd_data<T: Elem>(g: &Geom, dy: &[T], w: &[T], b: Option<&[T]>) -> Vec<T> {
+pub fn conv_bwd_data<T: Elem>(g: &Geom, dy: &[T], w: &[T], b: Option<&[T]>) -> Vec<T> {
     if let (Some(dyf), Some(wf), true) = (fast_f32(dy), fast_f32(w), g.s == [1; 3]) {
         if (0..3).all(|a| g.p[a] < g.k[a]) {
             return from_f32(data_as_forward(g, dyf, wf, b.and_then(fast_f32)));
@@ -427,7 +355,7 @@ pub(crate) fn conv_bwd_data<T: Elem>(g: &Geom, dy: &[T], w: &[T], b: Option<&[T]
 /// Weight gradient of [`conv_fwd`]: `dw[co, ci, k] = sum dy[n, co, o] * x[n, ci, o*s + k - p]`.
 /// Work is cut into a fixed number of parts, each with its own accumulator, summed in order:
 /// the result does not depend on thread scheduling.
-pub(crate) fn conv_bwd_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
+pub fn conv_bwd_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     if let (Some(xf), Some(dyf)) = (fast_f32(x), fast_f32(dy)) {
         let dw = conv_bwd_weight_f32(g, xf, dyf);
         // SAFETY: T is f32 (fast_f32 succeeded); same layout and length.
@@ -501,7 +429,7 @@ pub(crate) fn conv_bwd_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
 }
 
 /// Bias gradient: `db[c] = sum over n and space of dy[n, c, ..]`.
-pub(crate) fn bias_grad<T: Elem>(n: usize, c: usize, sp: usize, dy: &[T]) -> Vec<T> {
+pub fn bias_grad<T: Elem>(n: usize, c: usize, sp: usize, dy: &[T]) -> Vec<T> {
     (0..c)
         .into_par_iter()
         .map(|ch| {
@@ -557,178 +485,23 @@ fn sum_parts<T: Elem>(
     acc
 }
 
-/// Zero-padded copy of the input in which every (image, channel, depth, row) line of the
-/// padded width `wp` is split into `sw` phases (`col = phase + sw * q` is stored at
-/// `phase * qlen + q`). Every kernel tap of every output pixel is then in bounds, and for any
-/// W stride the tap row of consecutive output pixels is contiguous: the kernel reads it in place.
-struct Padded {
-    data: Vec<f32>,
-    /// Padded depth and height.
-    dp: usize,
-    hp: usize,
-    /// Length of one phase and of one split line (`sw * qlen`).
-    qlen: usize,
-    line: usize,
-}
-
-impl Padded {
-    fn new(g: &Geom, x: &[f32]) -> Self {
-        let [id, ih, iw] = g.i;
-        let [pd, ph, pw] = g.p;
-        let sw = g.s[2];
-        let (dp, hp, wp) = (id + 2 * pd, ih + 2 * ph, iw + 2 * pw);
-        let qlen = wp.div_ceil(sw);
-        let line = sw * qlen;
-        let vol = dp * hp * line;
-        let mut data = vec![0.0f32; g.n * g.cin * vol];
-        data.par_chunks_mut(vol).enumerate().for_each(|(nc, dst)| {
-            let src = &x[nc * g.isz()..][..g.isz()];
-            for z in 0..id {
-                for y in 0..ih {
-                    let d = &mut dst[((z + pd) * hp + y + ph) * line..][..line];
-                    let s = &src[(z * ih + y) * iw..][..iw];
-                    if sw == 1 {
-                        d[pw..pw + iw].copy_from_slice(s);
-                    } else {
-                        // Phase by phase, without a division per element.
-                        for (phase, dq) in d.chunks_mut(qlen).enumerate() {
-                            // q with pw <= phase + sw*q < pw + iw
-                            let lo = pw.saturating_sub(phase).div_ceil(sw);
-                            let hi = (pw + iw).saturating_sub(phase).div_ceil(sw).min(qlen);
-                            for q in lo..hi {
-                                dq[q] = s[phase + sw * q - pw];
-                            }
-                        }
-                    }
-                }
-            }
-        });
-        Self {
-            data,
-            dp,
-            hp,
-            qlen,
-            line,
-        }
+/// [`conv_fwd`] of f32 data written into `y` (`n * cout * osz` values, every one overwritten):
+/// a caller that owns the output buffer (the runner's onnxruntime operator) saves the copy.
+/// The loop runs on `par` (without a register-blocked kernel, on rayon's pool).
+pub fn conv_fwd_f32_into(
+    g: &Geom,
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    y: &mut [f32],
+    par: &dyn Parallel,
+) {
+    assert_eq!(y.len(), g.n * g.cout * g.osz(), "output buffer size");
+    if micro::enabled() {
+        conv_fwd_implicit_on(g, x, w, b, y, par);
+    } else {
+        y.copy_from_slice(&conv_fwd(g, x, w, b));
     }
-
-    fn vol(&self) -> usize {
-        self.dp * self.hp * self.line
-    }
-
-    /// Offset of kernel row (c, kz, ky, kx) from the position of output pixel 0 of a row.
-    fn tap_offsets(&self, g: &Geom) -> Vec<usize> {
-        let [kd, kh, kw] = g.k;
-        let sw = g.s[2];
-        let mut offs = Vec::with_capacity(g.kc());
-        for c in 0..g.cin_g() {
-            for kz in 0..kd {
-                for ky in 0..kh {
-                    for kx in 0..kw {
-                        let tap = (kx % sw) * self.qlen + kx / sw;
-                        offs.push(c * self.vol() + (kz * self.hp + ky) * self.line + tap);
-                    }
-                }
-            }
-        }
-        offs
-    }
-
-    /// Offset of output row `r` (a (depth, height) pair) of image `n`, group `gi`.
-    fn row_base(&self, g: &Geom, n: usize, gi: usize, r: usize) -> usize {
-        let (oz, oy) = (r / g.o[1], r % g.o[1]);
-        (n * g.cin + gi * g.cin_g()) * self.vol()
-            + (oz * g.s[0] * self.hp + oy * g.s[1]) * self.line
-    }
-}
-
-/// Unit-stride data gradient as a forward convolution of `dy` with the flipped, transposed
-/// kernel and padding `k - 1 - p`: it then runs on the implicit-GEMM kernel with no col2im.
-fn data_as_forward(g: &Geom, dy: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
-    let (cin_g, cout_g, kvol) = (g.cin_g(), g.cout_g(), g.kvol());
-    let [kd, kh, kw] = g.k;
-    let gt = Geom {
-        n: g.n,
-        cin: g.cout,
-        cout: g.cin,
-        groups: g.groups,
-        i: g.o,
-        o: g.i,
-        k: g.k,
-        s: [1; 3],
-        p: [0, 1, 2].map(|a| g.k[a] - 1 - g.p[a]),
-    };
-    let mut wt = vec![0.0f32; w.len()];
-    for gi in 0..g.groups {
-        for co in 0..cout_g {
-            for ci in 0..cin_g {
-                let src = &w[((gi * cout_g + co) * cin_g + ci) * kvol..][..kvol];
-                let dst = &mut wt[((gi * cin_g + ci) * cout_g + co) * kvol..][..kvol];
-                for z in 0..kd {
-                    for y in 0..kh {
-                        for x in 0..kw {
-                            dst[(z * kh + y) * kw + x] =
-                                src[((kd - 1 - z) * kh + kh - 1 - y) * kw + kw - 1 - x];
-                        }
-                    }
-                }
-            }
-        }
-    }
-    conv_fwd_implicit(&gt, dy, &wt, b)
-}
-
-/// Output rows per work item: enough items to balance the threads, few enough to amortise.
-fn rows_per_item(g: &Geom) -> usize {
-    let total = g.n * g.groups * g.rows();
-    (total / (16 * num_threads())).clamp(1, 8)
-}
-
-/// Forward convolution as an implicit GEMM: the register-blocked kernel reads
-/// each tap row straight from the padded input, so no im2col buffer is written at all.
-fn conv_fwd_implicit(g: &Geom, x: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
-    let (osz, kc, ow) = (g.osz(), g.kc(), g.o[2]);
-    let cout_g = g.cout_g();
-    let xp = Padded::new(g, x);
-    let offs = xp.tap_offsets(g);
-    let packs: Vec<micro::Packed> = (0..g.groups)
-        .map(|gi| micro::pack_a(&w[gi * cout_g * kc..], cout_g, kc, kc, 1, ow))
-        .collect();
-    let mut y = vec![0.0f32; g.n * g.cout * osz];
-    let rows = g.rows();
-    let rpi = rows_per_item(g);
-    let per = rows.div_ceil(rpi);
-    let yp = SyncPtr(y.as_mut_ptr());
-    (0..g.n * g.groups * per).into_par_iter().for_each(|it| {
-        let (ng, ri) = (it / per, it % per);
-        let (n, gi) = (ng / g.groups, ng % g.groups);
-        let c0 = gi * cout_g;
-        for r in ri * rpi..((ri + 1) * rpi).min(rows) {
-            // SAFETY: item (n, gi, rows) alone writes these output rows; B reads stay inside
-            // the padded input by construction.
-            unsafe {
-                let dst = yp.get().add((n * g.cout + c0) * osz + r * ow);
-                if let Some(b) = b {
-                    for co in 0..cout_g {
-                        std::slice::from_raw_parts_mut(dst.add(co * osz), ow).fill(b[c0 + co]);
-                    }
-                }
-                let src = xp.data.as_ptr().add(xp.row_base(g, n, gi, r));
-                let c = Mat { ptr: dst, ld: osz };
-                micro::gemm_packed(
-                    &packs[gi],
-                    cout_g,
-                    kc,
-                    src,
-                    BLayout::Offsets(&offs),
-                    &c,
-                    ow,
-                    b.is_some(),
-                );
-            }
-        }
-    });
-    y
 }
 
 /// Register-blocked weight gradient: `dw^T[kcol, co] += x_tap[kcol, p] * dy^T[p, co]`, one output row
@@ -741,7 +514,7 @@ fn conv_bwd_weight_f32(g: &Geom, x: &[f32], dy: &[f32]) -> Vec<f32> {
     let rows = g.rows();
     let xp = Padded::new(g, x);
     let offs = xp.tap_offsets(g);
-    let rpt = rows_per_item(g);
+    let rpt = rows_per_item(g, num_threads());
     let ntiles = rows.div_ceil(rpt);
     let items = g.n * g.groups * ntiles;
     let dwt = sum_parts::<f32>(items, g.groups * kc * cout_g, |range, acc| {

@@ -1,0 +1,198 @@
+//! The runner's own 3-D convolution as an onnxruntime custom operator (docs/DESIGN.md §8).
+//!
+//! onnxruntime's CPU Conv runs a 3-D convolution as an explicit im2col buffer (27x the input
+//! volume) and one SGEMM; on the cost volumes of the refinement stages that buffer is hundreds of
+//! MB per node and the node runs at 40-70 GFLOP/s. The project's kernels (`cbem-conv`, the ones
+//! training uses) multiply in place (implicit GEMM, register-blocked AVX-512 / AVX2). The
+//! runner retargets eligible Conv nodes to this operator when it loads a graph
+//! ([`super::rewrite`]); the model files themselves stay standard ONNX.
+
+use cbem_conv::{conv_fwd_f32_into, Geom, Parallel};
+use ort::operator::{
+    BoxedKernel, ComputeContext, KernelContext, Operator, OperatorInput, OperatorOutput,
+};
+use ort::value::TensorElementType;
+
+/// The operator domain the retargeted nodes name.
+pub const DOMAIN: &str = "ai.cbem";
+/// The domain's version.
+pub const DOMAIN_VERSION: u64 = 1;
+/// The operator's name: Conv's inputs (X, W, optional B) and attributes (kernel_shape, pads,
+/// strides, group), 3-D only.
+pub const CONV3D_OP: &str = "Conv3d";
+
+/// The operator; its kernels run on the session's intra-op pool of `threads` threads.
+pub struct Conv3dOp {
+    threads: usize,
+}
+
+impl Conv3dOp {
+    /// The operator for sessions with `threads` intra-op threads.
+    pub fn new(threads: usize) -> Self {
+        Conv3dOp {
+            threads: threads.max(1),
+        }
+    }
+}
+
+fn err(msg: String) -> ort::Error {
+    ort::Error::new(msg)
+}
+
+/// `v` as three non-negative sizes (a missing attribute: `default`).
+fn three(v: Option<Vec<i64>>, default: usize, what: &str) -> ort::Result<[usize; 3]> {
+    let Some(v) = v else {
+        return Ok([default; 3]);
+    };
+    let u: Vec<usize> = v.iter().filter_map(|&x| usize::try_from(x).ok()).collect();
+    match u[..] {
+        [a, b, c] => Ok([a, b, c]),
+        // the rewrite only retargets symmetric padding; the first half is the begin pads
+        [a, b, c, ..] if u.len() == 6 && u[..3] == u[3..] => Ok([a, b, c]),
+        _ => Err(err(format!("{CONV3D_OP}: bad {what} {v:?}"))),
+    }
+}
+
+impl Operator for Conv3dOp {
+    type Kernel<'attr> = BoxedKernel<'attr>;
+
+    fn name(&self) -> &str {
+        CONV3D_OP
+    }
+
+    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
+        [
+            OperatorInput::required(TensorElementType::Float32),
+            OperatorInput::required(TensorElementType::Float32),
+            OperatorInput::optional(TensorElementType::Float32),
+        ]
+    }
+
+    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
+        [OperatorOutput::required(TensorElementType::Float32)]
+    }
+
+    fn create_kernel<'attr>(
+        &self,
+        kctx: &KernelContext<'attr>,
+    ) -> ort::Result<Self::Kernel<'attr>> {
+        let k = three(kctx.get::<Vec<i64>>("kernel_shape"), 0, "kernel_shape")?;
+        let p = three(kctx.get::<Vec<i64>>("pads"), 0, "pads")?;
+        let s = three(kctx.get::<Vec<i64>>("strides"), 1, "strides")?;
+        let groups = kctx.get::<i64>("group").unwrap_or(1);
+        let groups = usize::try_from(groups)
+            .ok()
+            .filter(|&g| g > 0)
+            .ok_or_else(|| err(format!("{CONV3D_OP}: bad group {groups}")))?;
+        let threads = self.threads;
+        Ok(Box::new(move |ctx: &ComputeContext| {
+            compute(ctx, threads, (k, p, s, groups))
+        }))
+    }
+}
+
+/// The kernel's loops on onnxruntime's own intra-op pool, so that no second pool competes with
+/// it for the cores (a rayon pool beside it ran the 2048 px scene at --scales 1 in 9.1 s/Mpx
+/// against 6.3 for onnxruntime's Conv).
+struct OrtPool<'a> {
+    ctx: &'a ComputeContext,
+    threads: usize,
+    failed: std::sync::atomic::AtomicBool,
+}
+
+// SAFETY: the compute context is only used to call onnxruntime's thread-safe ParallelFor.
+unsafe impl Sync for OrtPool<'_> {}
+
+impl Parallel for OrtPool<'_> {
+    fn threads(&self) -> usize {
+        self.threads
+    }
+    fn for_each(&self, n: usize, f: &(dyn Fn(usize) + Sync)) {
+        if n == 0 {
+            return;
+        }
+        let f = SendFn(f);
+        let r = self
+            .ctx
+            .par_for(n, n.min(self.threads * 8), move |i| (f.0)(i));
+        if r.is_err() {
+            self.failed
+                .store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+    }
+}
+
+/// A shared reference to a Sync closure, sendable to onnxruntime's workers.
+#[derive(Clone, Copy)]
+struct SendFn<'a>(&'a (dyn Fn(usize) + Sync));
+// SAFETY: the closure is Sync, so sharing the reference across threads is sound.
+unsafe impl Send for SendFn<'_> {}
+
+/// One run of the kernel: checks the shapes against the attributes, then convolves.
+fn compute(
+    ctx: &ComputeContext,
+    threads: usize,
+    (k, p, s, groups): ([usize; 3], [usize; 3], [usize; 3], usize),
+) -> ort::Result<()> {
+    let missing = || err(format!("{CONV3D_OP}: missing input"));
+    let x = ctx.input(0)?.ok_or_else(missing)?;
+    let w = ctx.input(1)?.ok_or_else(missing)?;
+    let b = ctx.input(2)?;
+    let (xs, xd) = x.try_extract_tensor::<f32>()?;
+    let (ws, wd) = w.try_extract_tensor::<f32>()?;
+    let bd = match &b {
+        Some(b) => Some(b.try_extract_tensor::<f32>()?.1),
+        None => None,
+    };
+    let dims = |sh: &[i64]| -> Vec<usize> {
+        sh.iter()
+            .map(|&d| usize::try_from(d).unwrap_or(0))
+            .collect()
+    };
+    let (xs, ws) = (dims(xs), dims(ws));
+    let (n, cin) = (xs.first().copied(), xs.get(1).copied());
+    let cout = ws.first().copied().unwrap_or(0);
+    let ok = xs.len() == 5
+        && ws.len() == 5
+        && ws[2..] == k
+        && cin == Some(ws[1] * groups)
+        && cout % groups == 0
+        && bd.is_none_or(|b| b.len() == cout)
+        && (0..3).all(|a| xs[2 + a] + 2 * p[a] >= k[a] && s[a] > 0);
+    if !ok {
+        return Err(err(format!(
+            "{CONV3D_OP}: input {xs:?} and weight {ws:?} do not fit kernel {k:?}, group {groups}"
+        )));
+    }
+    let i = [xs[2], xs[3], xs[4]];
+    let o: [usize; 3] = std::array::from_fn(|a| (i[a] + 2 * p[a] - k[a]) / s[a] + 1);
+    let g = Geom {
+        n: n.unwrap_or(0),
+        cin: cin.unwrap_or(0),
+        cout,
+        groups,
+        i,
+        o,
+        k,
+        s,
+        p,
+    };
+    let shape: Vec<i64> = [g.n, cout, o[0], o[1], o[2]]
+        .iter()
+        .map(|&d| d as i64)
+        .collect();
+    let mut out = ctx.output(0, shape)?.ok_or_else(missing)?;
+    let y = out.try_extract_tensor_mut::<f32>()?.1;
+    let par = OrtPool {
+        ctx,
+        threads,
+        failed: std::sync::atomic::AtomicBool::new(false),
+    };
+    conv_fwd_f32_into(&g, xd, wd, bd, y, &par);
+    if par.failed.into_inner() {
+        return Err(err(format!(
+            "{CONV3D_OP}: onnxruntime's parallel loop failed"
+        )));
+    }
+    Ok(())
+}

@@ -1,0 +1,14 @@
+//! Slice-level convolution kernels on NCDHW data (docs/DESIGN.md §7): register-blocked
+//! implicit GEMM on AVX-512 / AVX2 with a portable im2col + gemm-crate fallback, forward and
+//! backward, on the rayon pool. No tensor library: `cbem-kernels` wraps them as candle ops for
+//! training, and the runner (which never links candle) as an onnxruntime operator.
+
+#![warn(missing_docs)]
+
+mod engine;
+mod geom;
+mod implicit;
+mod micro;
+
+pub use engine::{bias_grad, conv_bwd_data, conv_bwd_weight, conv_fwd, conv_fwd_f32_into, Elem};
+pub use geom::{Geom, Parallel, Rayon};
