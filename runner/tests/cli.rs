@@ -336,6 +336,40 @@ fn model_with_corrupt_onnx_graph() {
 }
 
 #[test]
+fn model_with_corrupt_onnx_graph_and_the_own_conv3d_kernel() {
+    // the graph rewrite of `--conv3d cbem` reads the protobuf first: its error, in one line
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let model = model_with_core(
+        dir.path(),
+        b"\x08\x08garbage that is not a protobuf model",
+        true,
+    );
+    let out = dir.path().join("disp.tif");
+    let res = infer(&l, &r, &out, &["--model", s(&model), "--conv3d", "cbem"]);
+    assert_one_line_error(&res, "malformed ONNX protobuf");
+    assert_no_output(dir.path(), &out);
+}
+
+#[test]
+fn the_conv3d_choice_is_reported_and_a_bad_one_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let out = dir.path().join("disp.tif");
+    // the fixture has no 3-D convolution: the graph runs unchanged, the report names the kernel
+    let res = infer(&l, &r, &out, &["--json", "--conv3d", "cbem"]);
+    assert!(
+        res.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&res.stdout).unwrap();
+    assert_eq!(v["conv3d"], "cbem");
+    let bad = infer(&l, &r, &dir.path().join("d2.tif"), &["--conv3d", "mkl"]);
+    assert_one_line_error(&bad, "--conv3d");
+}
+
+#[test]
 fn model_folder_missing() {
     let dir = tempfile::tempdir().unwrap();
     let (l, r) = write_pair(dir.path(), W, H);

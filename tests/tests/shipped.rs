@@ -233,8 +233,10 @@ fn the_runners_conv3d_kernel_matches_onnxruntimes_conv_on_the_default_model() {
     let mut ours = Engine::load_with(&env, &dir, 2, Conv3dKernel::Cbem).unwrap();
     let mut theirs = Engine::load_with(&env, &dir, 2, Conv3dKernel::Onnxruntime).unwrap();
     // the aggregation's stride-1 3x3x3 convolutions: 1x1x1 and strided ones stay onnxruntime's
-    assert!(ours.conv3d_nodes() >= 20, "{} nodes", ours.conv3d_nodes());
-    assert_eq!(theirs.conv3d_nodes(), 0);
+    // (22 of them in `models/default`, 15 of which absorb the LeakyRelu after them)
+    let (nodes, fused) = ours.conv3d_nodes();
+    assert!(nodes >= 20 && fused >= 10, "{nodes} nodes, {fused} fused");
+    assert_eq!(theirs.conv3d_nodes(), (0, 0));
     let pairs = cbem_core::dataset::list_pairs(
         &root.join("samples/city-c"),
         cbem_core::dataset::Format::Us3d,
@@ -252,9 +254,8 @@ fn the_runners_conv3d_kernel_matches_onnxruntimes_conv_on_the_default_model() {
     let (max, mean) = diff(&a.data, &b.data);
     let (smax, _) = diff(&sa.data, &sb.data);
     eprintln!(
-        "conv3d kernel on {} nodes vs onnxruntime: disparity max {max:.2e}, mean {mean:.2e}; \
-         sigma max {smax:.2e}",
-        ours.conv3d_nodes()
+        "conv3d kernel on {nodes} nodes ({fused} fused) vs onnxruntime: disparity max \
+         {max:.2e}, mean {mean:.2e}; sigma max {smax:.2e}"
     );
     assert!(max <= KERNEL_PARITY_MAX_PX, "max {max}");
     assert!(mean <= KERNEL_PARITY_MEAN_PX, "mean {mean}");

@@ -29,7 +29,7 @@ pub struct Cli {
     #[arg(long, global = true, value_name = "N", help_heading = "Global options")]
     pub threads: Option<usize>,
     /// Which kernel runs the models' 3-D convolutions: onnxruntime (its own Conv) or cbem (the
-    /// project's, as an onnxruntime custom operator; about 3 % faster, more memory).
+    /// project's, as an onnxruntime custom operator; about 10 % faster, more memory).
     #[arg(
         long,
         global = true,

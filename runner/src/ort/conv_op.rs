@@ -1,10 +1,9 @@
 //! The runner's own 3-D convolution as an onnxruntime custom operator (docs/DESIGN.md §8).
 //!
-//! onnxruntime's CPU Conv runs a 3-D convolution as an explicit im2col buffer (27x the input
-//! volume) and one SGEMM; on the cost volumes of the refinement stages that buffer is hundreds of
-//! MB per node and the node runs at 40-70 GFLOP/s. The project's kernels (`cbem-conv`, the ones
-//! training uses) multiply in place (implicit GEMM, register-blocked AVX-512 / AVX2). The
-//! runner retargets eligible Conv nodes to this operator when it loads a graph
+//! onnxruntime's CPU Conv runs a 3-D convolution as an im2col buffer and one SGEMM, at 40-65
+//! GFLOP/s on the core's cost volumes. The project's kernels (`cbem-conv`, the ones training
+//! uses) multiply in place (implicit GEMM, register-blocked AVX-512 / AVX2), 1.3-1.9x faster on
+//! those nodes. The runner retargets eligible Conv nodes to this operator when it loads a graph
 //! ([`super::rewrite`]); the model files themselves stay standard ONNX.
 
 use cbem_conv::{conv_fwd_f32_into, Geom, Parallel};
@@ -18,8 +17,10 @@ pub const DOMAIN: &str = "ai.cbem";
 /// The domain's version.
 pub const DOMAIN_VERSION: u64 = 1;
 /// The operator's name: Conv's inputs (X, W, optional B) and attributes (kernel_shape, pads,
-/// strides, group), 3-D only.
+/// strides, group), 3-D only, plus an optional fused leaky ReLU ([`LEAKY_ATTR`]).
 pub const CONV3D_OP: &str = "Conv3d";
+/// The attribute carrying the slope of a fused leaky ReLU (0: ReLU) on a retargeted node.
+pub const LEAKY_ATTR: &str = "leaky_alpha";
 
 /// The operator; its kernels run on the session's intra-op pool of `threads` threads.
 pub struct Conv3dOp {
@@ -84,9 +85,10 @@ impl Operator for Conv3dOp {
             .ok()
             .filter(|&g| g > 0)
             .ok_or_else(|| err(format!("{CONV3D_OP}: bad group {groups}")))?;
+        let leaky = kctx.get::<f32>(LEAKY_ATTR);
         let threads = self.threads;
         Ok(Box::new(move |ctx: &ComputeContext| {
-            compute(ctx, threads, (k, p, s, groups))
+            compute(ctx, threads, (k, p, s, groups), leaky)
         }))
     }
 }
@@ -133,6 +135,7 @@ fn compute(
     ctx: &ComputeContext,
     threads: usize,
     (k, p, s, groups): ([usize; 3], [usize; 3], [usize; 3], usize),
+    leaky: Option<f32>,
 ) -> ort::Result<()> {
     let missing = || err(format!("{CONV3D_OP}: missing input"));
     let x = ctx.input(0)?.ok_or_else(missing)?;
@@ -188,7 +191,7 @@ fn compute(
         threads,
         failed: std::sync::atomic::AtomicBool::new(false),
     };
-    conv_fwd_f32_into(&g, xd, wd, bd, y, &par);
+    conv_fwd_f32_into(&g, xd, wd, bd, y, &par, leaky);
     if par.failed.into_inner() {
         return Err(err(format!(
             "{CONV3D_OP}: onnxruntime's parallel loop failed"

@@ -36,8 +36,9 @@ pub struct Engine {
     cbem: Option<Session>,
     /// Whether the CBEM graph takes the right view's disparity (its left-right input).
     cbem_takes_right: bool,
-    /// How many of the core graph's convolutions run on the project's kernel.
-    conv3d_nodes: usize,
+    /// How many of the core graph's convolutions run on the project's kernel, and how many of
+    /// those absorbed their activation.
+    conv3d_nodes: (usize, usize),
     /// The seeded last-stage graph, when the folder has one.
     last: Option<Session>,
     /// Whether upscaled runs use [`Engine::core_last`] (docs/DESIGN.md §8).
@@ -60,7 +61,8 @@ enum Graph<'a> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Conv3dKernel {
-    /// onnxruntime's own Conv (the default: the other is only about 3 % faster, docs/DESIGN.md §8).
+    /// onnxruntime's own Conv (the default: the other is about 10 % faster but takes more
+    /// memory than the default's 1 GiB target allows, docs/DESIGN.md §8).
     #[default]
     Onnxruntime,
     /// The project's own (`cbem-conv`), as an onnxruntime custom operator: eligible Conv nodes
@@ -103,7 +105,7 @@ fn build_session(
     name: &str,
     threads: usize,
     conv: Conv3dKernel,
-) -> Result<(Session, usize)> {
+) -> Result<(Session, (usize, usize))> {
     let ctx = || format!("model {}: building the onnxruntime session", dir.display());
     let loading = || format!("model {}: loading {name}", dir.display());
     let bytes = std::fs::read(file).map_err(|source| Error::Io {
@@ -114,7 +116,7 @@ fn build_session(
         Conv3dKernel::Cbem => {
             let r =
                 retarget_conv3d(&bytes).map_err(|e| Error::model(dir, format!("{name}: {e}")))?;
-            (r.nodes > 0).then_some((r.bytes, r.nodes))
+            (r.nodes > 0).then_some((r.bytes, (r.nodes, r.fused)))
         }
         Conv3dKernel::Onnxruntime => None,
     };
@@ -144,7 +146,7 @@ fn build_session(
             let s = b
                 .commit_from_memory(&bytes)
                 .map_err(|e| Error::ort(loading(), e))?;
-            Ok((s, 0))
+            Ok((s, (0, 0)))
         }
     }
 }
@@ -223,8 +225,9 @@ impl Engine {
     }
 
     /// How many of the core graph's 3-D convolutions run on the project's kernel
-    /// ([`Conv3dKernel::Cbem`]; 0 with onnxruntime's).
-    pub fn conv3d_nodes(&self) -> usize {
+    /// ([`Conv3dKernel::Cbem`]; 0 with onnxruntime's), and how many of those absorbed the
+    /// activation that followed them.
+    pub fn conv3d_nodes(&self) -> (usize, usize) {
         self.conv3d_nodes
     }
 

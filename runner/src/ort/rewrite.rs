@@ -9,7 +9,8 @@
 //! NodeProto.op_type = 4, NodeProto.attribute = 5, NodeProto.domain = 7, AttributeProto.name =
 //! 1, .s = 4, .ints = 8, OperatorSetIdProto.domain = 1, .version = 2.
 
-use super::conv_op::{CONV3D_OP, DOMAIN, DOMAIN_VERSION};
+use super::conv_op::{CONV3D_OP, DOMAIN, DOMAIN_VERSION, LEAKY_ATTR};
+use std::collections::HashMap;
 
 /// What a rewrite did.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -18,6 +19,8 @@ pub struct Rewritten {
     pub bytes: Vec<u8>,
     /// How many Conv nodes now run on the runner's kernel.
     pub nodes: usize,
+    /// How many of them absorbed the activation that followed them.
+    pub fused: usize,
 }
 
 /// A malformed model: the wire format did not parse where the rewrite had to look.
@@ -162,55 +165,173 @@ fn eligible(node: &[Field<'_>]) -> Result<bool, Malformed> {
     Ok(kernel == Some(true))
 }
 
-/// The node retargeted to the kernel operator, or None when it stays as it is.
-fn node(buf: &[u8]) -> Result<Option<Vec<u8>>, Malformed> {
-    let f = fields(buf)?;
-    let op = f.iter().find(|x| x.num == 4).map_or(&[][..], |x| x.payload);
-    let domain = f.iter().find(|x| x.num == 7).map_or(&[][..], |x| x.payload);
-    if op != b"Conv" || !(domain.is_empty() || domain == b"ai.onnx") || !eligible(&f)? {
-        return Ok(None);
-    }
-    let mut out = Vec::with_capacity(buf.len() + 16);
-    for x in f.iter().filter(|x| x.num != 7) {
-        if x.num == 4 {
-            put_bytes(&mut out, 4, CONV3D_OP.as_bytes());
-        } else {
-            out.extend_from_slice(x.whole);
-        }
-    }
-    put_bytes(&mut out, 7, DOMAIN.as_bytes());
-    Ok(Some(out))
+/// One node of the graph: its field, op type, domain, inputs and outputs.
+struct Node<'a> {
+    fields: Vec<Field<'a>>,
+    op: &'a [u8],
+    domain: &'a [u8],
+    inputs: Vec<&'a [u8]>,
+    outputs: Vec<&'a [u8]>,
 }
 
-fn graph(buf: &[u8]) -> Result<(Vec<u8>, usize), Malformed> {
-    let mut out = Vec::with_capacity(buf.len() + 1024);
-    let mut n = 0;
-    for f in fields(buf)? {
-        match (f.num, f.wire) {
-            (1, 2) => match node(f.payload)? {
-                Some(new) => {
-                    put_bytes(&mut out, 1, &new);
-                    n += 1;
+impl<'a> Node<'a> {
+    fn parse(buf: &'a [u8]) -> Result<Self, Malformed> {
+        let fields = fields(buf)?;
+        let get = |k| {
+            fields
+                .iter()
+                .find(|x| x.num == k)
+                .map_or(&[][..], |x| x.payload)
+        };
+        let all = |k| {
+            fields
+                .iter()
+                .filter(|x| x.num == k)
+                .map(|x| x.payload)
+                .collect()
+        };
+        Ok(Node {
+            op: get(4),
+            domain: get(7),
+            inputs: all(1),
+            outputs: all(2),
+            fields,
+        })
+    }
+
+    fn standard(&self) -> bool {
+        self.domain.is_empty() || self.domain == b"ai.onnx"
+    }
+
+    /// The slope of this node as an activation the kernel can fuse: LeakyRelu (its alpha,
+    /// ONNX's default 0.01) or Relu (0).
+    fn activation(&self) -> Result<Option<f32>, Malformed> {
+        if !self.standard() || self.inputs.len() != 1 || self.outputs.len() != 1 {
+            return Ok(None);
+        }
+        match self.op {
+            b"Relu" => Ok(Some(0.0)),
+            b"LeakyRelu" => {
+                let mut alpha = 0.01;
+                for a in self.fields.iter().filter(|f| f.num == 5 && f.wire == 2) {
+                    let attr = fields(a.payload)?;
+                    let name = attr
+                        .iter()
+                        .find(|f| f.num == 1)
+                        .map_or(&[][..], |f| f.payload);
+                    if name == b"alpha" {
+                        let f = attr.iter().find(|f| f.num == 2 && f.wire == 5);
+                        let raw = f.ok_or(Malformed("alpha without a float"))?.whole;
+                        let bytes: [u8; 4] = raw[raw.len() - 4..].try_into().unwrap_or([0; 4]);
+                        alpha = f32::from_le_bytes(bytes);
+                    }
                 }
-                None => out.extend_from_slice(f.whole),
-            },
-            _ => out.extend_from_slice(f.whole),
+                Ok(Some(alpha).filter(|a| (0.0..=1.0).contains(a)))
+            }
+            _ => Ok(None),
         }
     }
-    Ok((out, n))
+}
+
+/// The Conv node `conv` retargeted to the kernel operator, writing `out` instead of its own
+/// output, with a fused activation of slope `leaky` when given.
+fn retargeted(conv: &Node<'_>, out: Option<&[u8]>, leaky: Option<f32>) -> Vec<u8> {
+    let mut b = Vec::new();
+    for x in conv.fields.iter().filter(|x| x.num != 7) {
+        match (x.num, out) {
+            (4, _) => put_bytes(&mut b, 4, CONV3D_OP.as_bytes()),
+            (2, Some(o)) => put_bytes(&mut b, 2, o),
+            _ => b.extend_from_slice(x.whole),
+        }
+    }
+    if let Some(alpha) = leaky {
+        let mut a = Vec::new();
+        put_bytes(&mut a, 1, LEAKY_ATTR.as_bytes());
+        put_varint(&mut a, 2 << 3 | 5);
+        a.extend_from_slice(&alpha.to_le_bytes());
+        put_varint(&mut a, 20 << 3);
+        put_varint(&mut a, 1); // AttributeProto.AttributeType.FLOAT
+        put_bytes(&mut b, 5, &a);
+    }
+    put_bytes(&mut b, 7, DOMAIN.as_bytes());
+    b
+}
+
+/// The graph with its eligible Conv nodes retargeted; a Conv whose output only feeds one
+/// LeakyRelu or Relu (and is no graph output) absorbs it, as onnxruntime's own Conv fusion
+/// would. Returns the graph and how many nodes were retargeted and fused.
+fn graph(buf: &[u8]) -> Result<(Vec<u8>, usize, usize), Malformed> {
+    let top = fields(buf)?;
+    let mut nodes = Vec::new();
+    for (i, f) in top.iter().enumerate() {
+        if (f.num, f.wire) == (1, 2) {
+            nodes.push((i, Node::parse(f.payload)?));
+        }
+    }
+    // how many times each value is read, and by which node (the last one)
+    let mut uses: HashMap<&[u8], (usize, usize)> = HashMap::new();
+    for (k, (_, n)) in nodes.iter().enumerate() {
+        for &v in &n.inputs {
+            let e = uses.entry(v).or_insert((0, k));
+            *e = (e.0 + 1, k);
+        }
+    }
+    for f in top.iter().filter(|f| (f.num, f.wire) == (12, 2)) {
+        let name = fields(f.payload)?
+            .iter()
+            .find(|x| x.num == 1)
+            .map_or(&[][..], |x| x.payload);
+        uses.entry(name).or_insert((0, usize::MAX)).0 += 1;
+    }
+    let mut replace: HashMap<usize, Vec<u8>> = HashMap::new();
+    let mut dropped = std::collections::HashSet::new();
+    for (k, (i, n)) in nodes.iter().enumerate() {
+        if n.op != b"Conv" || !n.standard() || !eligible(&n.fields)? {
+            continue;
+        }
+        let fuse = match (
+            n.outputs.as_slice(),
+            uses.get(n.outputs.first().copied().unwrap_or(b"")),
+        ) {
+            ([_], Some(&(1, j))) if j != usize::MAX && j > k => {
+                let act = &nodes[j].1;
+                act.activation()?.map(|a| (j, act.outputs[0], a))
+            }
+            _ => None,
+        };
+        let bytes = match fuse {
+            Some((j, out, alpha)) => {
+                dropped.insert(nodes[j].0);
+                retargeted(n, Some(out), Some(alpha))
+            }
+            None => retargeted(n, None, None),
+        };
+        replace.insert(*i, bytes);
+    }
+    let mut out = Vec::with_capacity(buf.len() + 1024);
+    for (i, f) in top.iter().enumerate() {
+        if dropped.contains(&i) {
+            continue;
+        }
+        match replace.get(&i) {
+            Some(new) => put_bytes(&mut out, 1, new),
+            None => out.extend_from_slice(f.whole),
+        }
+    }
+    Ok((out, replace.len(), dropped.len()))
 }
 
 /// Retargets every eligible 3-D Conv node of the serialized `model` to the runner's kernel
 /// operator and declares its domain; a model without one comes back unchanged.
 pub fn retarget_conv3d(model: &[u8]) -> Result<Rewritten, Malformed> {
     let mut out = Vec::with_capacity(model.len() + 1024);
-    let mut nodes = 0;
+    let (mut nodes, mut fused) = (0, 0);
     let mut declared = false;
     for f in fields(model)? {
         match (f.num, f.wire) {
             (7, 2) => {
-                let (g, n) = graph(f.payload)?;
-                nodes += n;
+                let (g, n, k) = graph(f.payload)?;
+                (nodes, fused) = (nodes + n, fused + k);
                 put_bytes(&mut out, 7, &g);
             }
             (8, 2) => {
@@ -227,6 +348,7 @@ pub fn retarget_conv3d(model: &[u8]) -> Result<Rewritten, Malformed> {
         return Ok(Rewritten {
             bytes: model.to_vec(),
             nodes,
+            fused,
         });
     }
     if !declared {
@@ -236,7 +358,11 @@ pub fn retarget_conv3d(model: &[u8]) -> Result<Rewritten, Malformed> {
         put_varint(&mut opset, DOMAIN_VERSION);
         put_bytes(&mut out, 8, &opset);
     }
-    Ok(Rewritten { bytes: out, nodes })
+    Ok(Rewritten {
+        bytes: out,
+        nodes,
+        fused,
+    })
 }
 
 #[cfg(test)]
@@ -260,11 +386,15 @@ mod tests {
     }
 
     fn conv(kernel: &[i64], pads: &[i64], packed: bool) -> Vec<u8> {
+        conv_to("y", kernel, pads, packed)
+    }
+
+    fn conv_to(out: &str, kernel: &[i64], pads: &[i64], packed: bool) -> Vec<u8> {
         let mut n = Vec::new();
         for s in ["x", "w"] {
             put_bytes(&mut n, 1, s.as_bytes());
         }
-        put_bytes(&mut n, 2, b"y");
+        put_bytes(&mut n, 2, out.as_bytes());
         put_bytes(&mut n, 4, b"Conv");
         put_bytes(&mut n, 5, &attr_ints("kernel_shape", kernel, packed));
         put_bytes(&mut n, 5, &attr_ints("pads", pads, packed));
@@ -344,5 +474,58 @@ mod tests {
         cut.truncate(cut.len() - 3);
         assert!(retarget_conv3d(&cut).is_err());
         assert!(retarget_conv3d(&[0x0b, 0x01]).is_err());
+    }
+
+    fn leaky(input: &str, out: &str, alpha: f32) -> Vec<u8> {
+        let mut n = Vec::new();
+        put_bytes(&mut n, 1, input.as_bytes());
+        put_bytes(&mut n, 2, out.as_bytes());
+        put_bytes(&mut n, 4, b"LeakyRelu");
+        let mut a = Vec::new();
+        put_bytes(&mut a, 1, b"alpha");
+        put_varint(&mut a, 2 << 3 | 5);
+        a.extend_from_slice(&alpha.to_le_bytes());
+        put_bytes(&mut n, 5, &a);
+        n
+    }
+
+    #[test]
+    fn a_conv_feeding_one_activation_absorbs_it_and_others_do_not() {
+        let k = [3, 3, 3];
+        let nodes = vec![
+            conv_to("a", &k, &[1; 6], false),
+            leaky("a", "a2", 0.1),
+            // read twice: stays unfused
+            conv_to("b", &k, &[1; 6], false),
+            leaky("b", "b2", 0.1),
+            leaky("b", "b3", 0.2),
+        ];
+        let r = retarget_conv3d(&model(&nodes)).unwrap();
+        assert_eq!((r.nodes, r.fused), (2, 1));
+        let top = fields(&r.bytes).unwrap();
+        let g = fields(top.iter().find(|f| f.num == 7).unwrap().payload).unwrap();
+        let ns: Vec<_> = g
+            .iter()
+            .filter(|f| f.num == 1)
+            .map(|f| Node::parse(f.payload).unwrap())
+            .collect();
+        let ops: Vec<&[u8]> = ns.iter().map(|n| n.op).collect();
+        let conv3d = CONV3D_OP.as_bytes();
+        assert_eq!(ops, [conv3d, conv3d, b"LeakyRelu", b"LeakyRelu"]);
+        // the fused node writes the activation's output and carries its slope
+        assert_eq!(ns[0].outputs, [b"a2"]);
+        let attrs: Vec<_> = ns[0]
+            .fields
+            .iter()
+            .filter(|f| f.num == 5)
+            .map(|f| fields(f.payload).unwrap())
+            .collect();
+        let slope = attrs
+            .iter()
+            .find(|a| a[0].payload == LEAKY_ATTR.as_bytes())
+            .expect("fused slope");
+        let raw = slope.iter().find(|f| f.num == 2).unwrap().whole;
+        assert_eq!(f32::from_le_bytes(raw[1..5].try_into().unwrap()), 0.1);
+        assert_eq!(ns[1].outputs, [b"b"]);
     }
 }

@@ -4,7 +4,7 @@
 
 use crate::geom::{num_threads, Geom, Parallel, SyncPtr};
 use crate::implicit::{
-    conv_fwd_implicit, conv_fwd_implicit_on, data_as_forward, rows_per_item, Padded,
+    conv_fwd_implicit, conv_fwd_implicit_on, data_as_forward, leaky_relu, rows_per_item, Padded,
 };
 use crate::micro::{self, BLayout, Mat};
 use gemm::{gemm, Parallelism};
@@ -487,7 +487,8 @@ fn sum_parts<T: Elem>(
 
 /// [`conv_fwd`] of f32 data written into `y` (`n * cout * osz` values, every one overwritten):
 /// a caller that owns the output buffer (the runner's onnxruntime operator) saves the copy.
-/// The loop runs on `par` (without a register-blocked kernel, on rayon's pool).
+/// The loop runs on `par` (without a register-blocked kernel, on rayon's pool); `leaky` applies
+/// a leaky ReLU of that slope to the output (0: ReLU), fused into the loop.
 pub fn conv_fwd_f32_into(
     g: &Geom,
     x: &[f32],
@@ -495,12 +496,16 @@ pub fn conv_fwd_f32_into(
     b: Option<&[f32]>,
     y: &mut [f32],
     par: &dyn Parallel,
+    leaky: Option<f32>,
 ) {
     assert_eq!(y.len(), g.n * g.cout * g.osz(), "output buffer size");
     if micro::enabled() {
-        conv_fwd_implicit_on(g, x, w, b, y, par);
+        conv_fwd_implicit_on(g, x, w, b, y, par, leaky);
     } else {
         y.copy_from_slice(&conv_fwd(g, x, w, b));
+        if let Some(alpha) = leaky {
+            leaky_relu(y, alpha);
+        }
     }
 }
 

@@ -153,7 +153,7 @@ pub(crate) fn conv_fwd_implicit_into(
     b: Option<&[f32]>,
     y: &mut [f32],
 ) {
-    conv_fwd_implicit_on(g, x, w, b, y, &Rayon);
+    conv_fwd_implicit_on(g, x, w, b, y, &Rayon, None);
 }
 
 pub(crate) fn conv_fwd_implicit_on(
@@ -163,6 +163,7 @@ pub(crate) fn conv_fwd_implicit_on(
     b: Option<&[f32]>,
     y: &mut [f32],
     par: &dyn Parallel,
+    leaky: Option<f32>,
 ) {
     let (osz, kc, ow) = (g.osz(), g.kc(), g.o[2]);
     let cout_g = g.cout_g();
@@ -201,7 +202,23 @@ pub(crate) fn conv_fwd_implicit_on(
                     ow,
                     b.is_some(),
                 );
+                if let Some(alpha) = leaky {
+                    // while the rows are still in cache: no second pass over the volume
+                    for co in 0..cout_g {
+                        let row = std::slice::from_raw_parts_mut(dst.add(co * osz), ow);
+                        leaky_relu(row, alpha);
+                    }
+                }
             }
         }
     });
+}
+
+/// `v = max(v, alpha v)` for `alpha` in [0, 1] (0: ReLU), in place.
+pub(crate) fn leaky_relu(v: &mut [f32], alpha: f32) {
+    for x in v {
+        if *x < 0.0 {
+            *x *= alpha;
+        }
+    }
 }
