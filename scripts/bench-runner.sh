@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Runner benchmark (docs/DESIGN.md §8): s/Mpx and peak RSS of `cbem-run infer` at its default
 # settings, with the seeded last-stage 2x pass (--upscaled-pass last) and with --scales 1 on a
-# SIZE x SIZE scene (default 2048) mirrored from the bundled sample pair, the same two with the
-# runner's own 3-D convolution kernel (--conv3d cbem), then the core graph
+# SIZE x SIZE scene (default 2048) mirrored from the bundled sample pair, the same two with
+# onnxruntime's own 3-D convolution instead of the runner's (--conv3d onnxruntime), then the core graph
 # alone on one whole 1024 px window, each the median of REPS runs (default 3) made side by side in
 # this one invocation. Each configuration runs in its own process, so that its peak RSS is its own.
 #   CBEM_BENCH_SIZE=8192 for the memory-flatness check; MODEL=<folder> for another model;
@@ -49,8 +49,8 @@ for bin in "${RUNS[@]}"; do
     fi
     row "--scales 1$tag" "$bin" "$T/scene" --scales 1
     if "$bin" --help | grep -q -- --conv3d; then
-        row "default, --conv3d cbem$tag" "$bin" "$T/scene" --conv3d cbem
-        row "--scales 1, --conv3d cbem$tag" "$bin" "$T/scene" --scales 1 --conv3d cbem
+        row "default, --conv3d onnxruntime$tag" "$bin" "$T/scene" --conv3d onnxruntime
+        row "--scales 1, --conv3d onnxruntime$tag" "$bin" "$T/scene" --scales 1 --conv3d onnxruntime
     fi
     row "core graph + CBEM, one 1024 window$tag" "$bin" "$T/win" --scales 1 --wmf-radius 0 --tile 0
 done

@@ -330,14 +330,15 @@ fn model_with_corrupt_onnx_graph() {
         true,
     );
     let out = dir.path().join("disp.tif");
-    let res = infer(&l, &r, &out, &["--model", s(&model)]);
+    let res = infer(&l, &r, &out, &["--model", s(&model), "--conv3d", "onnxruntime"]);
     assert_one_line_error(&res, "loading core.onnx");
     assert_no_output(dir.path(), &out);
 }
 
 #[test]
 fn model_with_corrupt_onnx_graph_and_the_own_conv3d_kernel() {
-    // the graph rewrite of `--conv3d cbem` reads the protobuf first: its error, in one line
+    // the graph rewrite of `--conv3d cbem` (the default) reads the protobuf first: its error,
+    // in one line
     let dir = tempfile::tempdir().unwrap();
     let (l, r) = write_pair(dir.path(), W, H);
     let model = model_with_core(

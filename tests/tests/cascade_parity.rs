@@ -17,7 +17,12 @@ use cbem_nn::init::seeded_init;
 use cbem_nn::layers::{hourglass3d, Emit};
 use cbem_nn::model::{CoreModel, CoreOutput, RefineAggregation};
 use cbem_nn::ops;
-use cbem_runner::ort::Engine;
+use cbem_runner::ort::{Conv3dKernel, Engine};
+
+/// These are golden tests of the exported graphs against onnxruntime's own operators, so its
+/// Conv runs the 3-D convolutions here, not the runner's kernel (which `shipped.rs` checks
+/// against it).
+const ONNXRUNTIME_CONV: Conv3dKernel = Conv3dKernel::Onnxruntime;
 use cbem_tests::{abs_diff, run_onnx, textured_pair, write_untrained_run};
 use cbem_train::batch::{plane_tensor, tensor_plane};
 use cbem_train::core_training::load_run;
@@ -168,7 +173,7 @@ fn exported_cascade_matches_candle_on_two_sizes() {
     let (rc, _, model) = load_run(&run).unwrap();
     assert_eq!(rc.model, ModelConfig::preset("tiny3").unwrap());
     let env = cbem_tests::ort_env();
-    let mut engine = Engine::load(env, &out, 2).unwrap();
+    let mut engine = Engine::load_with(env, &out, 2, ONNXRUNTIME_CONV).unwrap();
     for (w, h, shift) in [(96usize, 64usize, 5.0f32), (77, 45, -6.0)] {
         let (l, r) = textured_pair(w, h, shift);
         let o = candle_forward(&model, &l, &r);
@@ -234,7 +239,7 @@ fn exported_cascade_with_full_refinement_matches_candle() {
     cbem_train::export::export_run(&run, &out, "tiny3-full").unwrap();
     let (_, _, model) = load_run(&run).unwrap();
     let env = cbem_tests::ort_env();
-    let mut engine = Engine::load(env, &out, 2).unwrap();
+    let mut engine = Engine::load_with(env, &out, 2, ONNXRUNTIME_CONV).unwrap();
     for (w, h, shift) in [(96usize, 64usize, 5.0f32), (77, 45, -6.0)] {
         let (l, r) = textured_pair(w, h, shift);
         let o = candle_forward(&model, &l, &r);
@@ -323,7 +328,7 @@ fn exported_cascade_with_range_pooling_matches_candle() {
         assert_eq!(back.model.refine[1].range_pool, pool, "config round trip");
         let o = candle_forward(&model, &l, &r);
         let cd = tensor_plane(&o.disp).unwrap().data;
-        let mut engine = Engine::load(env, &out, 2).unwrap();
+        let mut engine = Engine::load_with(env, &out, 2, ONNXRUNTIME_CONV).unwrap();
         let (od, _) = engine.run(&l, &r).unwrap();
         let (dmax, dmean) = abs_diff(&cd, &od.data);
         eprintln!("cascade, range pool {pool}: disparity max {dmax:.2e} mean {dmean:.2e}");

@@ -8,7 +8,12 @@
 
 use candle_core::Device;
 use cbem_nn::model::CoreModel;
-use cbem_runner::ort::{Engine, ViewStats};
+use cbem_runner::ort::{Conv3dKernel, Engine, ViewStats};
+
+/// These are golden tests of the exported graphs against onnxruntime's own operators, so its
+/// Conv runs the 3-D convolutions here, not the runner's kernel (which `shipped.rs` checks
+/// against it).
+const ONNXRUNTIME_CONV: Conv3dKernel = Conv3dKernel::Onnxruntime;
 use cbem_tests::{abs_diff, textured_pair, write_untrained_run};
 use cbem_train::batch::{plane_tensor, tensor_plane};
 use cbem_train::core_training::load_run;
@@ -56,7 +61,7 @@ fn exported_core_matches_candle_on_two_sizes() {
     cbem_train::export::export_run(&run, &out, "tiny").unwrap();
     let (_, _, model) = load_run(&run).unwrap();
     let env = cbem_tests::ort_env();
-    let mut engine = Engine::load(env, &out, 2).unwrap();
+    let mut engine = Engine::load_with(env, &out, 2, ONNXRUNTIME_CONV).unwrap();
     // one size a multiple of 32, one that needs internal padding (dynamic H and W)
     for (w, h, shift) in [(96usize, 64usize, 5.0f32), (77, 45, -6.0)] {
         let (l, r) = textured_pair(w, h, shift);
@@ -79,7 +84,7 @@ fn exported_core_matches_candle_with_given_stats_and_defaults_to_per_image() {
     write_untrained_run(&run, "tiny", 12).unwrap();
     cbem_train::export::export_run(&run, &out, "tiny").unwrap();
     let (_, _, model) = load_run(&run).unwrap();
-    let mut engine = Engine::load(cbem_tests::ort_env(), &out, 2).unwrap();
+    let mut engine = Engine::load_with(cbem_tests::ort_env(), &out, 2, ONNXRUNTIME_CONV).unwrap();
     assert!(engine.has_stats(), "an exported graph has the stats inputs");
     let (l, r) = textured_pair(77, 45, 4.0);
     // Statistics far from the planes' own, so that an override that does not reach the graph

@@ -28,13 +28,13 @@ pub struct Cli {
     /// onnxruntime intra-op threads (default: all available cores).
     #[arg(long, global = true, value_name = "N", help_heading = "Global options")]
     pub threads: Option<usize>,
-    /// Which kernel runs the models' 3-D convolutions: onnxruntime (its own Conv) or cbem (the
-    /// project's, as an onnxruntime custom operator; about 10 % faster, more memory).
+    /// Which kernel runs the models' 3-D convolutions: cbem (the project's, as an onnxruntime
+    /// custom operator, where AVX-512 or AVX2 is available) or onnxruntime (its own Conv).
     #[arg(
         long,
         global = true,
         value_name = "KERNEL",
-        default_value = "onnxruntime",
+        default_value = "cbem",
         help_heading = "Global options"
     )]
     pub conv3d: Conv3dKernel,

@@ -61,13 +61,14 @@ enum Graph<'a> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Conv3dKernel {
-    /// onnxruntime's own Conv (the default: the other is about 10 % faster but takes more
-    /// memory than the default's 1 GiB target allows, docs/DESIGN.md §8).
-    #[default]
-    Onnxruntime,
     /// The project's own (`cbem-conv`), as an onnxruntime custom operator: eligible Conv nodes
-    /// are retargeted when a graph is loaded; the model files stay standard ONNX.
+    /// are retargeted when a graph is loaded; the model files stay standard ONNX. The default
+    /// where a register-blocked kernel runs (AVX-512 or AVX2 + FMA); elsewhere it falls back to
+    /// onnxruntime's Conv, which is then as fast.
+    #[default]
     Cbem,
+    /// onnxruntime's own Conv.
+    Onnxruntime,
 }
 
 impl std::str::FromStr for Conv3dKernel {
@@ -113,12 +114,12 @@ fn build_session(
         source,
     })?;
     let retargeted = match conv {
-        Conv3dKernel::Cbem => {
+        Conv3dKernel::Cbem if cbem_conv::fast_kernel() => {
             let r =
                 retarget_conv3d(&bytes).map_err(|e| Error::model(dir, format!("{name}: {e}")))?;
             (r.nodes > 0).then_some((r.bytes, (r.nodes, r.fused)))
         }
-        Conv3dKernel::Onnxruntime => None,
+        Conv3dKernel::Cbem | Conv3dKernel::Onnxruntime => None,
     };
     let mut b = Session::builder(env)
         .and_then(|b| {

@@ -7,6 +7,7 @@ use crate::implicit::{
     conv_fwd_implicit, conv_fwd_implicit_on, data_as_forward, leaky_relu, rows_per_item, Padded,
 };
 use crate::micro::{self, BLayout, Mat};
+use crate::slab::conv_fwd_slabs;
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 use std::any::TypeId;
@@ -486,7 +487,8 @@ fn sum_parts<T: Elem>(
 }
 
 /// [`conv_fwd`] of f32 data written into `y` (`n * cout * osz` values, every one overwritten):
-/// a caller that owns the output buffer (the runner's onnxruntime operator) saves the copy.
+/// a caller that owns the output buffer (the runner's onnxruntime operator) saves the copy, and
+/// stride-1 convolutions pad per work item rather than the whole input (`slab`).
 /// The loop runs on `par` (without a register-blocked kernel, on rayon's pool); `leaky` applies
 /// a leaky ReLU of that slope to the output (0: ReLU), fused into the loop.
 pub fn conv_fwd_f32_into(
@@ -499,7 +501,9 @@ pub fn conv_fwd_f32_into(
     leaky: Option<f32>,
 ) {
     assert_eq!(y.len(), g.n * g.cout * g.osz(), "output buffer size");
-    if micro::enabled() {
+    if micro::enabled() && g.s == [1; 3] {
+        conv_fwd_slabs(g, (x, w, b), y, par, leaky);
+    } else if micro::enabled() {
         conv_fwd_implicit_on(g, x, w, b, y, par, leaky);
     } else {
         y.copy_from_slice(&conv_fwd(g, x, w, b));

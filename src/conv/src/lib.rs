@@ -9,6 +9,14 @@ mod engine;
 mod geom;
 mod implicit;
 mod micro;
+mod slab;
 
 pub use engine::{bias_grad, conv_bwd_data, conv_bwd_weight, conv_fwd, conv_fwd_f32_into, Elem};
 pub use geom::{Geom, Parallel, Rayon};
+
+/// Whether this process runs a register-blocked kernel (AVX-512 or AVX2 + FMA, unless
+/// `CBEM_KERNELS_PORTABLE` is set); without one the kernels fall back to im2col + the gemm
+/// crate on rayon's pool, which is no faster than onnxruntime's own convolution.
+pub fn fast_kernel() -> bool {
+    micro::enabled()
+}
