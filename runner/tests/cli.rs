@@ -322,34 +322,24 @@ fn model_with_checksum_mismatch() {
 
 #[test]
 fn model_with_corrupt_onnx_graph() {
-    let dir = tempfile::tempdir().unwrap();
-    let (l, r) = write_pair(dir.path(), W, H);
-    let model = model_with_core(
-        dir.path(),
-        b"\x08\x08garbage that is not a protobuf model",
-        true,
-    );
-    let out = dir.path().join("disp.tif");
-    let res = infer(&l, &r, &out, &["--model", s(&model), "--conv3d", "onnxruntime"]);
-    assert_one_line_error(&res, "loading core.onnx");
-    assert_no_output(dir.path(), &out);
-}
-
-#[test]
-fn model_with_corrupt_onnx_graph_and_the_own_conv3d_kernel() {
-    // the graph rewrite of `--conv3d cbem` (the default) reads the protobuf first: its error,
-    // in one line
-    let dir = tempfile::tempdir().unwrap();
-    let (l, r) = write_pair(dir.path(), W, H);
-    let model = model_with_core(
-        dir.path(),
-        b"\x08\x08garbage that is not a protobuf model",
-        true,
-    );
-    let out = dir.path().join("disp.tif");
-    let res = infer(&l, &r, &out, &["--model", s(&model), "--conv3d", "cbem"]);
-    assert_one_line_error(&res, "malformed ONNX protobuf");
-    assert_no_output(dir.path(), &out);
+    // with onnxruntime's Conv the graph goes to onnxruntime as it is; with the runner's kernel
+    // (the default) the graph rewrite reads the protobuf first: either error in one line
+    for (kernel, message) in [
+        ("onnxruntime", "loading core.onnx"),
+        ("cbem", "malformed ONNX protobuf"),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let (l, r) = write_pair(dir.path(), W, H);
+        let model = model_with_core(
+            dir.path(),
+            b"\x08\x08garbage that is not a protobuf model",
+            true,
+        );
+        let out = dir.path().join("disp.tif");
+        let res = infer(&l, &r, &out, &["--model", s(&model), "--conv3d", kernel]);
+        assert_one_line_error(&res, message);
+        assert_no_output(dir.path(), &out);
+    }
 }
 
 #[test]

@@ -165,13 +165,17 @@ pub(crate) fn conv_fwd_implicit_on(
     par: &dyn Parallel,
     leaky: Option<f32>,
 ) {
-    let (osz, kc, ow) = (g.osz(), g.kc(), g.o[2]);
-    let cout_g = g.cout_g();
+    let (osz, ow, cout_g) = (g.osz(), g.o[2], g.cout_g());
     let xp = Padded::new_on(g, x, par);
     let offs = xp.tap_offsets(g);
-    let packs: Vec<micro::Packed> = (0..g.groups)
-        .map(|gi| micro::pack_a(&w[gi * cout_g * kc..], cout_g, kc, kc, 1, ow))
-        .collect();
+    let packs = pack_groups(g, w);
+    let job = RowJob {
+        packs: &packs,
+        offs: &offs,
+        g,
+        b,
+        leaky,
+    };
     let rows = g.rows();
     let rpi = rows_per_item(g, par.threads());
     let per = rows.div_ceil(rpi);
@@ -185,33 +189,57 @@ pub(crate) fn conv_fwd_implicit_on(
             // the padded input by construction.
             unsafe {
                 let dst = yp.get().add((n * g.cout + c0) * osz + r * ow);
-                if let Some(b) = b {
-                    for co in 0..cout_g {
-                        std::slice::from_raw_parts_mut(dst.add(co * osz), ow).fill(b[c0 + co]);
-                    }
-                }
                 let src = xp.data.as_ptr().add(xp.row_base(g, n, gi, r));
-                let c = Mat { ptr: dst, ld: osz };
-                micro::gemm_packed(
-                    &packs[gi],
-                    cout_g,
-                    kc,
-                    src,
-                    BLayout::Offsets(&offs),
-                    &c,
-                    ow,
-                    b.is_some(),
-                );
-                if let Some(alpha) = leaky {
-                    // while the rows are still in cache: no second pass over the volume
-                    for co in 0..cout_g {
-                        let row = std::slice::from_raw_parts_mut(dst.add(co * osz), ow);
-                        leaky_relu(row, alpha);
-                    }
-                }
+                job.run(gi, src, dst);
             }
         }
     });
+}
+
+/// Each group's weights packed for the register-blocked kernel.
+pub(crate) fn pack_groups(g: &Geom, w: &[f32]) -> Vec<micro::Packed> {
+    let (kc, cout_g) = (g.kc(), g.cout_g());
+    (0..g.groups)
+        .map(|gi| micro::pack_a(&w[gi * cout_g * kc..], cout_g, kc, kc, 1, g.o[2]))
+        .collect()
+}
+
+/// What every output row of a register-blocked forward pass shares: each group's packed
+/// weights, the tap offsets, the bias and the fused activation.
+pub(crate) struct RowJob<'a> {
+    pub(crate) packs: &'a [micro::Packed],
+    pub(crate) offs: &'a [usize],
+    pub(crate) g: &'a Geom,
+    pub(crate) b: Option<&'a [f32]>,
+    pub(crate) leaky: Option<f32>,
+}
+
+impl RowJob<'_> {
+    /// One output row of group `gi`: bias, the GEMM over the taps from `src`, then the
+    /// activation while the row is still in cache (no second pass over the volume).
+    ///
+    /// # Safety
+    /// `dst` points at the row in channel `gi * cout_g` of an output with channel stride
+    /// `osz`, that no other task writes; every tap `src + offs[k] + x` (x < ow) is readable.
+    pub(crate) unsafe fn run(&self, gi: usize, src: *const f32, dst: *mut f32) {
+        let g = self.g;
+        let (osz, ow, cout_g) = (g.osz(), g.o[2], g.cout_g());
+        let c0 = gi * cout_g;
+        if let Some(b) = self.b {
+            for co in 0..cout_g {
+                std::slice::from_raw_parts_mut(dst.add(co * osz), ow).fill(b[c0 + co]);
+            }
+        }
+        let c = Mat { ptr: dst, ld: osz };
+        let bl = BLayout::Offsets(self.offs);
+        let (pa, kc) = (&self.packs[gi], g.kc());
+        micro::gemm_packed(pa, cout_g, kc, src, bl, &c, ow, self.b.is_some());
+        if let Some(alpha) = self.leaky {
+            for co in 0..cout_g {
+                leaky_relu(std::slice::from_raw_parts_mut(dst.add(co * osz), ow), alpha);
+            }
+        }
+    }
 }
 
 /// `v = max(v, alpha v)` for `alpha` in [0, 1] (0: ReLU), in place.

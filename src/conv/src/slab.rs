@@ -6,8 +6,7 @@
 //! (docs/DESIGN.md §8).
 
 use crate::geom::{Geom, Parallel, SyncPtr};
-use crate::implicit::leaky_relu;
-use crate::micro::{self, BLayout, Mat};
+use crate::implicit::{pack_groups, RowJob};
 
 /// Floats a slab is sized for: about 1 MB, a per-core L2.
 const SLAB_FLOATS: usize = 256 << 10;
@@ -92,12 +91,17 @@ pub(crate) fn conv_fwd_slabs(
     leaky: Option<f32>,
 ) {
     let [od, oh, ow] = g.o;
-    let (osz, kc, cout_g) = (g.osz(), g.kc(), g.cout_g());
+    let (osz, cout_g) = (g.osz(), g.cout_g());
     let slab = Slab::new(g);
     let offs = slab.tap_offsets(g);
-    let packs: Vec<micro::Packed> = (0..g.groups)
-        .map(|gi| micro::pack_a(&w[gi * cout_g * kc..], cout_g, kc, kc, 1, ow))
-        .collect();
+    let packs = pack_groups(g, w);
+    let job = RowJob {
+        packs: &packs,
+        offs: &offs,
+        g,
+        b,
+        leaky,
+    };
     let blocks = oh.div_ceil(slab.rows);
     let yp = SyncPtr(y.as_mut_ptr());
     par.for_each(g.n * g.groups * od * blocks, &|it| {
@@ -111,28 +115,7 @@ pub(crate) fn conv_fwd_slabs(
             // lies inside the slab by construction.
             unsafe {
                 let dst = yp.get().add((n * g.cout + c0) * osz + (z * oh + oy) * ow);
-                if let Some(b) = b {
-                    for co in 0..cout_g {
-                        std::slice::from_raw_parts_mut(dst.add(co * osz), ow).fill(b[c0 + co]);
-                    }
-                }
-                let src = s.as_ptr().add((oy - y0) * slab.line);
-                let c = Mat { ptr: dst, ld: osz };
-                micro::gemm_packed(
-                    &packs[gi],
-                    cout_g,
-                    kc,
-                    src,
-                    BLayout::Offsets(&offs),
-                    &c,
-                    ow,
-                    b.is_some(),
-                );
-                if let Some(alpha) = leaky {
-                    for co in 0..cout_g {
-                        leaky_relu(std::slice::from_raw_parts_mut(dst.add(co * osz), ow), alpha);
-                    }
-                }
+                job.run(gi, s.as_ptr().add((oy - y0) * slab.line), dst);
             }
         }
     });
