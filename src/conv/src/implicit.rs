@@ -168,14 +168,7 @@ pub(crate) fn conv_fwd_implicit_on(
     let (osz, ow, cout_g) = (g.osz(), g.o[2], g.cout_g());
     let xp = Padded::new_on(g, x, par);
     let offs = xp.tap_offsets(g);
-    let packs = pack_groups(g, w);
-    let job = RowJob {
-        packs: &packs,
-        offs: &offs,
-        g,
-        b,
-        leaky,
-    };
+    let job = RowJob::new(g, w, &offs, b, leaky);
     let rows = g.rows();
     let rpi = rows_per_item(g, par.threads());
     let per = rows.div_ceil(rpi);
@@ -196,25 +189,39 @@ pub(crate) fn conv_fwd_implicit_on(
     });
 }
 
-/// Each group's weights packed for the register-blocked kernel.
-pub(crate) fn pack_groups(g: &Geom, w: &[f32]) -> Vec<micro::Packed> {
-    let (kc, cout_g) = (g.kc(), g.cout_g());
-    (0..g.groups)
-        .map(|gi| micro::pack_a(&w[gi * cout_g * kc..], cout_g, kc, kc, 1, g.o[2]))
-        .collect()
-}
-
 /// What every output row of a register-blocked forward pass shares: each group's packed
 /// weights, the tap offsets, the bias and the fused activation.
 pub(crate) struct RowJob<'a> {
-    pub(crate) packs: &'a [micro::Packed],
-    pub(crate) offs: &'a [usize],
-    pub(crate) g: &'a Geom,
-    pub(crate) b: Option<&'a [f32]>,
-    pub(crate) leaky: Option<f32>,
+    packs: Vec<micro::Packed>,
+    offs: &'a [usize],
+    g: &'a Geom,
+    b: Option<&'a [f32]>,
+    leaky: Option<f32>,
 }
 
-impl RowJob<'_> {
+impl<'a> RowJob<'a> {
+    /// The job of convolution `g` with weights `w` (each group's packed for the kernel), tap
+    /// offsets `offs`, bias `b` and fused activation slope `leaky`.
+    pub(crate) fn new(
+        g: &'a Geom,
+        w: &[f32],
+        offs: &'a [usize],
+        b: Option<&'a [f32]>,
+        leaky: Option<f32>,
+    ) -> Self {
+        let (kc, cout_g) = (g.kc(), g.cout_g());
+        let packs = (0..g.groups)
+            .map(|gi| micro::pack_a(&w[gi * cout_g * kc..], cout_g, kc, kc, 1, g.o[2]))
+            .collect();
+        RowJob {
+            packs,
+            offs,
+            g,
+            b,
+            leaky,
+        }
+    }
+
     /// One output row of group `gi`: bias, the GEMM over the taps from `src`, then the
     /// activation while the row is still in cache (no second pass over the volume).
     ///

@@ -6,7 +6,7 @@
 //! (docs/DESIGN.md §8).
 
 use crate::geom::{Geom, Parallel, SyncPtr};
-use crate::implicit::{pack_groups, RowJob};
+use crate::implicit::RowJob;
 
 /// Floats a slab is sized for: about 1 MB, a per-core L2.
 const SLAB_FLOATS: usize = 256 << 10;
@@ -94,14 +94,7 @@ pub(crate) fn conv_fwd_slabs(
     let (osz, cout_g) = (g.osz(), g.cout_g());
     let slab = Slab::new(g);
     let offs = slab.tap_offsets(g);
-    let packs = pack_groups(g, w);
-    let job = RowJob {
-        packs: &packs,
-        offs: &offs,
-        g,
-        b,
-        leaky,
-    };
+    let job = RowJob::new(g, w, &offs, b, leaky);
     let blocks = oh.div_ceil(slab.rows);
     let yp = SyncPtr(y.as_mut_ptr());
     par.for_each(g.n * g.groups * od * blocks, &|it| {
