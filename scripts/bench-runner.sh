@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Runner benchmark (docs/DESIGN.md §8): s/Mpx and peak RSS of `cbem-run infer` at its default
 # settings, with the seeded last-stage 2x pass (--upscaled-pass last) and with --scales 1 on a
-# SIZE x SIZE scene (default 2048) mirrored from the bundled sample pair, the same two with
-# onnxruntime's own 3-D convolution instead of the runner's (--conv3d onnxruntime), then the core graph
+# SIZE x SIZE scene (default 2048) mirrored from the bundled sample pair, the default and
+# --scales 1 with each 3-D convolution kernel forced (--conv3d cbem / onnxruntime; the kernel
+# column says which one each row ran: the default, auto, picks by instruction set), then the core graph
 # alone on one whole 1024 px window, each the median of REPS runs (default 3) made side by side in
 # this one invocation. Each configuration runs in its own process, so that its peak RSS is its own.
 #   CBEM_BENCH_SIZE=8192 for the memory-flatness check; MODEL=<folder> for another model;
@@ -31,16 +32,17 @@ S=samples/city-c/SYN_3001_000
 median() { python3 -c 'import statistics,sys; print("%.3f" % statistics.median(float(v) for v in sys.argv[1:]))' "$@"; }
 row() { # label binary scene extra-args...
     local label="$1" bin="$2" scene="$3"; shift 3
-    local secs=() rss=()
+    local secs=() rss=() kernel=""
     for _ in $(seq "$REPS"); do
         "$bin" --json infer --model "$MODEL" --left "${scene}_LEFT_RGB.tif" \
             --right "${scene}_RIGHT_RGB.tif" --out "$T/out.tif" "$@" > "$T/r.json"
         secs+=("$(python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); print(r["timings"]["infer_ms"] / 1e3 / (r["width"] * r["height"] / 1e6))' "$T/r.json")")
         rss+=("$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["peak_rss_mib"])' "$T/r.json")")
+        kernel="$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1])).get("conv3d", "-"))' "$T/r.json")"
     done
-    printf '%-44s %10s %12s\n' "$label" "$(median "${secs[@]}")" "$(median "${rss[@]}")"
+    printf '%-44s %10s %12s %12s\n' "$label" "$(median "${secs[@]}")" "$(median "${rss[@]}")" "$kernel"
 }
-printf '%-44s %10s %12s\n' "configuration (${SIZE}x${SIZE}, $REPS runs)" "s/Mpx" "peak MiB"
+printf '%-44s %10s %12s %12s\n' "configuration (${SIZE}x${SIZE}, $REPS runs)" "s/Mpx" "peak MiB" "conv3d"
 for bin in "${RUNS[@]}"; do
     tag=""; [ "$bin" != "${RUNS[0]}" ] && tag=" [old]"
     row "default$tag" "$bin" "$T/scene"
@@ -49,8 +51,10 @@ for bin in "${RUNS[@]}"; do
     fi
     row "--scales 1$tag" "$bin" "$T/scene" --scales 1
     if "$bin" --help | grep -q -- --conv3d; then
-        row "default, --conv3d onnxruntime$tag" "$bin" "$T/scene" --conv3d onnxruntime
-        row "--scales 1, --conv3d onnxruntime$tag" "$bin" "$T/scene" --scales 1 --conv3d onnxruntime
+        for k in cbem onnxruntime; do
+            row "default, --conv3d $k$tag" "$bin" "$T/scene" --conv3d "$k"
+            row "--scales 1, --conv3d $k$tag" "$bin" "$T/scene" --scales 1 --conv3d "$k"
+        done
     fi
     row "core graph + CBEM, one 1024 window$tag" "$bin" "$T/win" --scales 1 --wmf-radius 0 --tile 0
 done

@@ -356,8 +356,69 @@ fn the_conv3d_choice_is_reported_and_a_bad_one_refused() {
     );
     let v: serde_json::Value = serde_json::from_slice(&res.stdout).unwrap();
     assert_eq!(v["conv3d"], "cbem");
+    // the default (auto) reports what it resolved to: the project's kernel only with AVX-512
+    let res = infer(&l, &r, &dir.path().join("d1.tif"), &["--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&res.stdout).unwrap();
+    let want = if cbem_conv::wide_kernel() {
+        "cbem"
+    } else {
+        "onnxruntime"
+    };
+    assert_eq!(v["conv3d"], want);
     let bad = infer(&l, &r, &dir.path().join("d2.tif"), &["--conv3d", "mkl"]);
     assert_one_line_error(&bad, "--conv3d");
+}
+
+#[test]
+fn dev_profile_reports_the_last_runs_operators_and_leaves_no_trace_behind() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = write_pair(dir.path(), W, H);
+    let tmp = dir.path().join("tmp");
+    std::fs::create_dir(&tmp).unwrap();
+    let trace = dir.path().join("trace.json");
+    let (lib, model) = (ort_lib(), fixture("shift"));
+    let args = [
+        "--ort-lib",
+        s(&lib),
+        "dev",
+        "profile",
+        "--model",
+        s(&model),
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--size",
+        "12",
+        "--runs",
+        "2",
+        "--trace",
+        s(&trace),
+    ];
+    let res = Command::new(env!("CARGO_BIN_EXE_cbem-run"))
+        .args(args)
+        .env("TMPDIR", &tmp)
+        .output()
+        .unwrap();
+    assert!(
+        res.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&res.stdout).unwrap();
+    assert_eq!(v["size"], 12);
+    assert_eq!(v["wall_ms"].as_array().map(Vec::len), Some(2));
+    assert!(!v["by_op"].as_array().unwrap().is_empty(), "{v}");
+    // the trace is kept where asked, and onnxruntime's own file is gone from the temp folder
+    // (which may hold onnxruntime's session-id file, .ses)
+    assert!(std::fs::metadata(&trace).unwrap().len() > 0);
+    let left: Vec<_> = std::fs::read_dir(&tmp)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("profile") || n.ends_with(".json"))
+        .collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
 }
 
 #[test]

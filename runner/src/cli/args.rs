@@ -29,12 +29,13 @@ pub struct Cli {
     #[arg(long, global = true, value_name = "N", help_heading = "Global options")]
     pub threads: Option<usize>,
     /// Which kernel runs the models' 3-D convolutions: cbem (the project's, as an onnxruntime
-    /// custom operator, where AVX-512 or AVX2 is available) or onnxruntime (its own Conv).
+    /// custom operator, where AVX-512 or AVX2 is available), onnxruntime (its own Conv), or
+    /// auto (cbem with AVX-512, where it is the faster, onnxruntime otherwise).
     #[arg(
         long,
         global = true,
         value_name = "KERNEL",
-        default_value = "cbem",
+        default_value = "auto",
         help_heading = "Global options"
     )]
     pub conv3d: Conv3dKernel,

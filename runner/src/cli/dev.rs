@@ -3,7 +3,7 @@
 //! model's empirical receptive field that the default margin is derived from.
 
 use crate::error::{Error, Result};
-use crate::ort::{self, Engine};
+use crate::ort::{self, Conv3dKernel, Engine};
 use crate::post::median::usable;
 use cbem_core::io::tiff::{SampleType, Source, StripWriter, TileWriter};
 use cbem_core::plane::Plane;
@@ -21,6 +21,9 @@ pub enum Dev {
     Diff(DiffArgs),
     /// Distance over which a one-pixel change of the left view changes the model's output.
     Receptive(ReceptiveArgs),
+    /// onnxruntime's profile of the core graph on one window: time per operator type in the
+    /// last of several runs (docs/DESIGN.md §8).
+    Profile(ProfileArgs),
 }
 
 /// Arguments of `dev mosaic`.
@@ -75,12 +78,36 @@ pub struct ReceptiveArgs {
     pub size: usize,
 }
 
+/// Arguments of `dev profile`.
+#[derive(Debug, Args)]
+pub struct ProfileArgs {
+    /// Model folder.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Left view (its top-left `size` square is used).
+    #[arg(long)]
+    pub left: PathBuf,
+    /// Right view.
+    #[arg(long)]
+    pub right: PathBuf,
+    /// Side of the square crop.
+    #[arg(long, default_value_t = 512)]
+    pub size: usize,
+    /// Runs of the core graph; the profile is that of the last (the first ones warm up).
+    #[arg(long, default_value_t = 2)]
+    pub runs: usize,
+    /// Keep onnxruntime's trace (Chrome trace JSON) at this path; otherwise it is deleted.
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
+}
+
 /// Runs a developer subcommand and prints one JSON document.
-pub fn run(cmd: &Dev, ort_lib: Option<&Path>, threads: usize) -> Result<()> {
+pub fn run(cmd: &Dev, ort_lib: Option<&Path>, threads: usize, conv: Conv3dKernel) -> Result<()> {
     let v = match cmd {
         Dev::Mosaic(a) => mosaic(a)?,
         Dev::Diff(a) => diff(a)?,
         Dev::Receptive(a) => receptive(a, ort_lib, threads)?,
+        Dev::Profile(a) => profile(a, ort_lib, threads, conv)?,
     };
     println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
     Ok(())
@@ -195,12 +222,7 @@ fn receptive(
     let lib = ort::locate(ort_lib)?;
     let env = ort::init(&lib)?;
     let mut engine = Engine::load(&env, &a.model, threads)?;
-    let crop = |p: &Path| -> Result<Plane> {
-        let mut s = Source::open(p)?;
-        let n = a.size.min(s.width).min(s.height);
-        Ok(s.rows(0, n)?.crop(0, 0, n, n))
-    };
-    let (l, r) = (crop(&a.left)?, crop(&a.right)?);
+    let (l, r) = (square(&a.left, a.size)?, square(&a.right, a.size)?);
     let n = l.width;
     let (d0, _) = engine.run(&l, &r)?;
     let c = n / 2;
@@ -220,6 +242,99 @@ fn receptive(
     }
     out.insert("size".into(), json!(n));
     Ok(serde_json::Value::Object(out))
+}
+
+/// The top-left `size` square of a view (smaller if the view is).
+fn square(p: &Path, size: usize) -> Result<Plane> {
+    let mut s = Source::open(p)?;
+    let n = size.min(s.width).min(s.height);
+    Ok(s.rows(0, n)?.crop(0, 0, n, n))
+}
+
+fn profile(
+    a: &ProfileArgs,
+    ort_lib: Option<&Path>,
+    threads: usize,
+    conv: Conv3dKernel,
+) -> Result<serde_json::Value> {
+    if a.runs == 0 {
+        return Err(Error::Mismatch("profile needs at least one run".into()));
+    }
+    let (l, r) = (square(&a.left, a.size)?, square(&a.right, a.size)?);
+    let lib = ort::locate(ort_lib)?;
+    let env = ort::init(&lib)?;
+    // onnxruntime appends a timestamp and .json to the prefix; the guard, dropped after the
+    // engine (which may write the trace when dropped after a failed run), removes it
+    let stem = format!("cbem-profile-{}-", std::process::id());
+    let _guard = TraceCleanup(stem.clone());
+    let prefix = std::env::temp_dir().join(format!("{stem}core"));
+    let mut engine = Engine::load_profiled(&env, &a.model, threads, conv, &prefix)?;
+    let mut walls = Vec::new();
+    for _ in 0..a.runs {
+        let t = std::time::Instant::now();
+        engine.core(&l, &r, None)?;
+        walls.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let file = engine.end_profiling()?;
+    let text = std::fs::read_to_string(&file).map_err(|source| Error::Io { path: file, source })?;
+    let events: Vec<serde_json::Value> = serde_json::from_str(&text)?;
+    let mut v = last_run_by_op(&events);
+    if let Some(keep) = &a.trace {
+        cbem_core::fsutil::write_atomic(keep, text.as_bytes())?;
+        v["trace"] = json!(keep);
+    }
+    v["size"] = json!(l.width);
+    v["wall_ms"] = json!(walls);
+    v["conv3d_nodes"] = json!(engine.conv3d_nodes());
+    Ok(v)
+}
+
+/// Removes the temp directory's files whose names start with its stem.
+struct TraceCleanup(String);
+
+impl Drop for TraceCleanup {
+    fn drop(&mut self) {
+        let Ok(dir) = std::fs::read_dir(std::env::temp_dir()) else {
+            return;
+        };
+        for e in dir.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&self.0) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+/// Sums the node kernel times of a trace's last `model_run`, per operator type, largest first.
+fn last_run_by_op(events: &[serde_json::Value]) -> serde_json::Value {
+    let num = |e: &serde_json::Value, k: &str| e[k].as_f64().unwrap_or(0.0);
+    let run = events
+        .iter()
+        .filter(|e| e["cat"] == "Session" && e["name"] == "model_run")
+        .max_by(|x, y| num(x, "ts").total_cmp(&num(y, "ts")));
+    let (t0, t1) = run.map_or((0.0, f64::INFINITY), |e| {
+        (num(e, "ts"), num(e, "ts") + num(e, "dur"))
+    });
+    let mut by: std::collections::BTreeMap<String, (f64, usize)> = Default::default();
+    for e in events.iter().filter(|e| {
+        e["cat"] == "Node"
+            && e["name"]
+                .as_str()
+                .is_some_and(|n| n.ends_with("_kernel_time"))
+            && (t0..=t1).contains(&num(e, "ts"))
+    }) {
+        let op = e["args"]["op_name"].as_str().unwrap_or("?").to_string();
+        let s = by.entry(op).or_default();
+        *s = (s.0 + num(e, "dur") / 1e3, s.1 + 1);
+    }
+    let total: f64 = by.values().map(|s| s.0).sum();
+    let mut ops: Vec<_> = by.into_iter().collect();
+    ops.sort_by(|x, y| y.1 .0.total_cmp(&x.1 .0));
+    let ops: Vec<_> = ops
+        .into_iter()
+        .map(|(op, (ms, n))| json!({ "op": op, "ms": ms, "nodes": n, "share": ms / total.max(1e-9) }))
+        .collect();
+    json!({ "run_ms": run.map(|e| num(e, "dur") / 1e3), "nodes_ms": total, "by_op": ops })
 }
 
 #[cfg(test)]
@@ -251,6 +366,31 @@ mod tests {
         assert_eq!(r["skipped_invalid"], 2 * w as u64);
         assert_eq!(r["mean_abs_diff"], 2.0 / 6.0);
         assert_eq!(r["max_abs_diff"], 2.0);
+    }
+
+    /// Only the last run's node kernel times count, grouped by operator type, largest first;
+    /// fence events and the earlier (warm-up) run are left out.
+    #[test]
+    fn a_profile_sums_the_last_runs_kernel_times_per_operator() {
+        let ev = |cat: &str, name: &str, ts: f64, dur: f64, op: &str| json!({ "cat": cat, "name": name, "ts": ts, "dur": dur, "args": { "op_name": op } });
+        let events = vec![
+            ev("Session", "model_run", 0.0, 100.0, ""),
+            ev("Node", "a_kernel_time", 10.0, 9000.0, "Conv"),
+            ev("Session", "model_run", 200.0, 100.0, ""),
+            ev("Node", "a_kernel_time", 210.0, 3000.0, "Conv"),
+            ev("Node", "b_kernel_time", 220.0, 2000.0, "Conv"),
+            ev("Node", "b_fence_before", 221.0, 500.0, "Conv"),
+            ev("Node", "c_kernel_time", 230.0, 4000.0, "Mul"),
+        ];
+        let v = last_run_by_op(&events);
+        assert_eq!(v["run_ms"], 0.1);
+        assert_eq!(v["nodes_ms"], 9.0);
+        let ops = v["by_op"].as_array().unwrap();
+        assert_eq!(ops[0]["op"], "Conv");
+        assert_eq!(ops[0]["ms"], 5.0);
+        assert_eq!(ops[0]["nodes"], 2);
+        assert_eq!(ops[1]["op"], "Mul");
+        assert_eq!(ops.len(), 2);
     }
 
     const INVALID: f32 = cbem_core::contract::INVALID_DISP;

@@ -27,7 +27,7 @@ pub fn run(cli: Cli) -> Result<()> {
             let report = eval(&a, ort_lib, (threads, cli.conv3d), !cli.json)?;
             print_report(&report, cli.json, EvalSummary::text)
         }
-        Command::Dev(d) => dev::run(&d, ort_lib, threads),
+        Command::Dev(d) => dev::run(&d, ort_lib, threads, cli.conv3d),
     }
 }
 

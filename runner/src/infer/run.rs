@@ -279,7 +279,7 @@ impl Matcher {
             engine,
             model: model.to_path_buf(),
             threads,
-            conv3d,
+            conv3d: conv3d.resolve(),
             load_ms: ms_since(t),
         })
     }

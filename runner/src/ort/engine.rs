@@ -61,23 +61,43 @@ enum Graph<'a> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Conv3dKernel {
-    /// The project's own (`cbem-conv`), as an onnxruntime custom operator: eligible Conv nodes
-    /// are retargeted when a graph is loaded; the model files stay standard ONNX. The default
-    /// where a register-blocked kernel runs (AVX-512 or AVX2 + FMA); elsewhere it falls back to
-    /// onnxruntime's Conv, which is then as fast.
+    /// [`Conv3dKernel::Cbem`] where it was measured to beat onnxruntime's Conv (the AVX-512
+    /// kernel), [`Conv3dKernel::Onnxruntime`] elsewhere (the AVX2 kernel was 1.5x slower on
+    /// the refinement stages' shapes).
     #[default]
+    Auto,
+    /// The project's own (`cbem-conv`), as an onnxruntime custom operator: eligible Conv nodes
+    /// are retargeted when a graph is loaded; the model files stay standard ONNX. Without a
+    /// register-blocked kernel (AVX-512, or AVX2 + FMA) it falls back to onnxruntime's Conv.
     Cbem,
     /// onnxruntime's own Conv.
     Onnxruntime,
+}
+
+impl Conv3dKernel {
+    /// The kernel that actually runs on this machine: never [`Conv3dKernel::Auto`].
+    pub fn resolve(self) -> Conv3dKernel {
+        let own = match self {
+            Conv3dKernel::Auto => cbem_conv::wide_kernel(),
+            Conv3dKernel::Cbem => cbem_conv::fast_kernel(),
+            Conv3dKernel::Onnxruntime => false,
+        };
+        if own {
+            Conv3dKernel::Cbem
+        } else {
+            Conv3dKernel::Onnxruntime
+        }
+    }
 }
 
 impl std::str::FromStr for Conv3dKernel {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
         match s {
+            "auto" => Ok(Conv3dKernel::Auto),
             "cbem" => Ok(Conv3dKernel::Cbem),
             "onnxruntime" => Ok(Conv3dKernel::Onnxruntime),
-            _ => Err(format!("expected cbem or onnxruntime, got {s:?}")),
+            _ => Err(format!("expected auto, cbem or onnxruntime, got {s:?}")),
         }
     }
 }
@@ -106,6 +126,7 @@ fn build_session(
     name: &str,
     threads: usize,
     conv: Conv3dKernel,
+    profile: Option<&Path>,
 ) -> Result<(Session, (usize, usize))> {
     let ctx = || format!("model {}: building the onnxruntime session", dir.display());
     let loading = || format!("model {}: loading {name}", dir.display());
@@ -113,13 +134,13 @@ fn build_session(
         path: file.to_path_buf(),
         source,
     })?;
-    let retargeted = match conv {
-        Conv3dKernel::Cbem if cbem_conv::fast_kernel() => {
+    let retargeted = match conv.resolve() {
+        Conv3dKernel::Cbem => {
             let r =
                 retarget_conv3d(&bytes).map_err(|e| Error::model(dir, format!("{name}: {e}")))?;
             (r.nodes > 0).then_some((r.bytes, (r.nodes, r.fused)))
         }
-        Conv3dKernel::Cbem | Conv3dKernel::Onnxruntime => None,
+        Conv3dKernel::Auto | Conv3dKernel::Onnxruntime => None,
     };
     let mut b = Session::builder(env)
         .and_then(|b| {
@@ -132,6 +153,10 @@ fn build_session(
         })
         .and_then(|b| b.with_inter_threads(1).map_err(ort::Error::<()>::from))
         .and_then(|b| b.with_memory_pattern(false).map_err(ort::Error::<()>::from))
+        .and_then(|b| match profile {
+            Some(prefix) => b.with_profiling(prefix).map_err(ort::Error::<()>::from),
+            None => Ok(b),
+        })
         .map_err(|e| Error::ort(ctx(), e))?;
     match retargeted {
         Some((bytes, nodes)) => {
@@ -182,6 +207,28 @@ impl Engine {
         threads: usize,
         conv: Conv3dKernel,
     ) -> Result<Self> {
+        Self::load_inner(env, dir, threads, conv, None)
+    }
+
+    /// [`Engine::load_with`], with onnxruntime's profiler on for the core graph's session: it
+    /// writes a Chrome-trace JSON file named from `prefix` (see [`Engine::end_profiling`]).
+    pub fn load_profiled(
+        env: &ort::environment::Environment,
+        dir: &Path,
+        threads: usize,
+        conv: Conv3dKernel,
+        prefix: &Path,
+    ) -> Result<Self> {
+        Self::load_inner(env, dir, threads, conv, Some(prefix))
+    }
+
+    fn load_inner(
+        env: &ort::environment::Environment,
+        dir: &Path,
+        threads: usize,
+        conv: Conv3dKernel,
+        profile: Option<&Path>,
+    ) -> Result<Self> {
         if !dir.is_dir() {
             return Err(Error::model(dir, "folder does not exist"));
         }
@@ -191,13 +238,13 @@ impl Engine {
         // weights that `Manifest::verify` would also hash can be hundreds of MB.
         let core = check_sha(dir, &manifest.core)?;
         let (session, conv3d_nodes) =
-            build_session(env, dir, &core, &manifest.core.file, threads, conv)?;
+            build_session(env, dir, &core, &manifest.core.file, threads, conv, profile)?;
         let has_stats = check_core(dir, &session)?;
         let (cbem, cbem_takes_right) = match &manifest.cbem {
             None => (None, false),
             Some(entry) => {
                 let file = check_sha(dir, entry)?;
-                let (cb, _) = build_session(env, dir, &file, &entry.file, threads, conv)?;
+                let (cb, _) = build_session(env, dir, &file, &entry.file, threads, conv, None)?;
                 let takes_right = check_cbem(dir, &cb)?;
                 (Some(cb), takes_right)
             }
@@ -206,7 +253,7 @@ impl Engine {
             None => None,
             Some(entry) => {
                 let file = check_sha(dir, entry)?;
-                let (s, _) = build_session(env, dir, &file, &entry.file, threads, conv)?;
+                let (s, _) = build_session(env, dir, &file, &entry.file, threads, conv, None)?;
                 check_core_last(dir, &s)?;
                 Some(s)
             }
@@ -223,6 +270,18 @@ impl Engine {
             seeded_upscale: false,
             shrink: shrinking_run_options()?,
         })
+    }
+
+    /// Ends the core session's profiling and returns the trace file onnxruntime wrote (every
+    /// run since the session was built). Only meaningful after [`Engine::load_profiled`].
+    pub fn end_profiling(&mut self) -> Result<PathBuf> {
+        let f = self.session.end_profiling().map_err(|e| {
+            Error::ort(
+                format!("model {}: ending the profiler", self.dir.display()),
+                e,
+            )
+        })?;
+        Ok(PathBuf::from(f))
     }
 
     /// How many of the core graph's 3-D convolutions run on the project's kernel

@@ -20,3 +20,10 @@ pub use geom::{Geom, Parallel, Rayon};
 pub fn fast_kernel() -> bool {
     micro::enabled()
 }
+
+/// Whether this process runs the AVX-512 kernel (unless `CBEM_KERNELS_NO_AVX512` or
+/// `CBEM_KERNELS_PORTABLE` is set): the one that beats onnxruntime's 3-D convolution on the
+/// runner's shapes; the AVX2 kernel was slower there (docs/DESIGN.md §8).
+pub fn wide_kernel() -> bool {
+    micro::wide()
+}

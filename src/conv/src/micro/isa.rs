@@ -63,6 +63,11 @@ pub(crate) fn enabled() -> bool {
     isa().is_some()
 }
 
+/// Whether the kernel this process runs is the AVX-512 one.
+pub(crate) fn wide() -> bool {
+    isa() == Some(Isa::Avx512)
+}
+
 #[cfg(target_arch = "x86_64")]
 fn detect(portable: bool, no_avx512: bool) -> Option<Isa> {
     if portable {

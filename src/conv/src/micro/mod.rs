@@ -14,5 +14,5 @@ mod isa;
 mod pack;
 
 pub(crate) use dispatch::{gemm_at, gemm_packed};
-pub(crate) use isa::enabled;
+pub(crate) use isa::{enabled, wide};
 pub(crate) use pack::{pack_a, BLayout, Mat, Packed};
