@@ -29,6 +29,17 @@ impl Isa {
             Isa::Avx2 => &[(6, 2), (4, 3), (12, 1)],
         }
     }
+
+    /// Time per issued multiply lane of a block shape, relative to the others. Measured on an
+    /// AVX2-only AMD EPYC with 3x3x3 convolutions (docs/DESIGN.md §7): with 16 output channels
+    /// on 256 px rows, (6, 2) blocks took 0.69-0.75x the time of (4, 3) ones although they
+    /// waste 2 of their 18 rows, so a (4, 3) lane counts 1.3; unmeasured shapes count 1.
+    pub(crate) fn lane_cost(self, shape: (usize, usize)) -> f64 {
+        match (self, shape) {
+            (Isa::Avx2, (4, 3)) => 1.3,
+            _ => 1.0,
+        }
+    }
 }
 
 /// 0: not yet detected, 1: AVX-512, 2: AVX2, 3: none (portable path).

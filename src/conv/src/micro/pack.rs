@@ -11,11 +11,13 @@ pub(crate) struct Packed {
     pub(super) isa: Isa,
 }
 
-/// The block shape of `isa` that wastes the fewest multiply lanes for a `rows x cols` output.
+/// The block shape of `isa` with the least expected time for a `rows x cols` output: the
+/// multiply lanes it issues (wasted ones included), each at its shape's [`Isa::lane_cost`].
 fn pick_shape(isa: Isa, rows: usize, cols: usize) -> (usize, usize) {
     let cost = |(mr, nv): (usize, usize)| {
         let nr = isa.lanes() * nv;
-        (rows.div_ceil(mr) * mr) as f64 * (cols.div_ceil(nr) * nr) as f64
+        let lanes = (rows.div_ceil(mr) * mr) as f64 * (cols.div_ceil(nr) * nr) as f64;
+        lanes * isa.lane_cost((mr, nv))
     };
     let shapes = isa.shapes();
     shapes.iter().copied().fold(
@@ -95,5 +97,20 @@ impl BRows for Offs<'_> {
     #[inline(always)]
     unsafe fn row(self, k: usize) -> *const f32 {
         self.0.add(*self.1.get_unchecked(k))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The runner's refinement-stage shapes on AVX2: 16 channels take (6, 2) blocks although
+    /// they waste 2 of 18 rows (a (4, 3) lane costs 1.3), 8 channels keep (4, 3), which fits
+    /// them exactly where (6, 2) would waste a third.
+    #[test]
+    fn avx2_picks_shapes_by_lane_cost() {
+        assert_eq!(pick_shape(Isa::Avx2, 16, 256), (6, 2));
+        assert_eq!(pick_shape(Isa::Avx2, 8, 512), (4, 3));
+        assert_eq!(pick_shape(Isa::Avx512, 16, 256), (8, 3));
     }
 }

@@ -317,6 +317,8 @@ pub fn cases3() -> Vec<Case> {
         // Rows wider than one register block plus a partial one, and an output channel count
         // that fills no block shape exactly.
         c([1, 3, 4, 5, 41], 13, [3, 3, 3], [1; 3], [1; 3], 1),
+        // A deeper reduction (12 x 27 = 324 taps) on rows that end in a partial block.
+        c([1, 12, 4, 5, 19], 7, [3, 3, 3], [1; 3], [1; 3], 1),
     ]
 }
 
