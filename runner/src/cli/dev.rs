@@ -61,9 +61,9 @@ pub struct DiffArgs {
     pub border: usize,
 }
 
-/// Arguments of `dev receptive`.
+/// A model and the top-left square window of a pair, for the commands that run one window.
 #[derive(Debug, Args)]
-pub struct ReceptiveArgs {
+pub struct WindowArgs {
     /// Model folder.
     #[arg(long)]
     pub model: PathBuf,
@@ -78,21 +78,30 @@ pub struct ReceptiveArgs {
     pub size: usize,
 }
 
+impl WindowArgs {
+    /// The two views' top-left squares (smaller if a view is).
+    fn views(&self) -> Result<(Plane, Plane)> {
+        Ok((
+            square(&self.left, self.size)?,
+            square(&self.right, self.size)?,
+        ))
+    }
+}
+
+/// Arguments of `dev receptive`.
+#[derive(Debug, Args)]
+pub struct ReceptiveArgs {
+    /// The model and window.
+    #[command(flatten)]
+    pub window: WindowArgs,
+}
+
 /// Arguments of `dev profile`.
 #[derive(Debug, Args)]
 pub struct ProfileArgs {
-    /// Model folder.
-    #[arg(long)]
-    pub model: PathBuf,
-    /// Left view (its top-left `size` square is used).
-    #[arg(long)]
-    pub left: PathBuf,
-    /// Right view.
-    #[arg(long)]
-    pub right: PathBuf,
-    /// Side of the square crop.
-    #[arg(long, default_value_t = 512)]
-    pub size: usize,
+    /// The model and window.
+    #[command(flatten)]
+    pub window: WindowArgs,
     /// Runs of the core graph; the profile is that of the last (the first ones warm up).
     #[arg(long, default_value_t = 2)]
     pub runs: usize,
@@ -221,8 +230,8 @@ fn receptive(
 ) -> Result<serde_json::Value> {
     let lib = ort::locate(ort_lib)?;
     let env = ort::init(&lib)?;
-    let mut engine = Engine::load(&env, &a.model, threads)?;
-    let (l, r) = (square(&a.left, a.size)?, square(&a.right, a.size)?);
+    let mut engine = Engine::load(&env, &a.window.model, threads)?;
+    let (l, r) = a.window.views()?;
     let n = l.width;
     let (d0, _) = engine.run(&l, &r)?;
     let c = n / 2;
@@ -260,7 +269,7 @@ fn profile(
     if a.runs == 0 {
         return Err(Error::Mismatch("profile needs at least one run".into()));
     }
-    let (l, r) = (square(&a.left, a.size)?, square(&a.right, a.size)?);
+    let (l, r) = a.window.views()?;
     let lib = ort::locate(ort_lib)?;
     let env = ort::init(&lib)?;
     // onnxruntime appends a timestamp and .json to the prefix; the guard, dropped after the
@@ -268,7 +277,7 @@ fn profile(
     let stem = format!("cbem-profile-{}-", std::process::id());
     let _guard = TraceCleanup(stem.clone());
     let prefix = std::env::temp_dir().join(format!("{stem}core"));
-    let mut engine = Engine::load_profiled(&env, &a.model, threads, conv, &prefix)?;
+    let mut engine = Engine::load_profiled(&env, &a.window.model, threads, conv, &prefix)?;
     let mut walls = Vec::new();
     for _ in 0..a.runs {
         let t = std::time::Instant::now();
