@@ -61,9 +61,9 @@ enum Graph<'a> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Conv3dKernel {
-    /// [`Conv3dKernel::Cbem`] where it was measured to beat onnxruntime's Conv (the AVX-512
-    /// kernel), [`Conv3dKernel::Onnxruntime`] elsewhere (the AVX2 kernel was 1.5x slower on
-    /// the refinement stages' shapes).
+    /// [`Conv3dKernel::Cbem`] with the AVX-512 kernel (the runs that measured it 0.8-0.9x
+    /// onnxruntime's time), [`Conv3dKernel::Onnxruntime`] elsewhere: the AVX2 kernel is only
+    /// level with onnxruntime's Conv (docs/DESIGN.md §8).
     #[default]
     Auto,
     /// The project's own (`cbem-conv`), as an onnxruntime custom operator: eligible Conv nodes

@@ -22,8 +22,8 @@ pub fn fast_kernel() -> bool {
 }
 
 /// Whether this process runs the AVX-512 kernel (unless `CBEM_KERNELS_NO_AVX512` or
-/// `CBEM_KERNELS_PORTABLE` is set): the one that beats onnxruntime's 3-D convolution on the
-/// runner's shapes; the AVX2 kernel was slower there (docs/DESIGN.md §8).
+/// `CBEM_KERNELS_PORTABLE` is set): the kernel the runner prefers to onnxruntime's 3-D
+/// convolution; the AVX2 one is only level with it there (docs/DESIGN.md §8).
 pub fn wide_kernel() -> bool {
     micro::wide()
 }
