@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Runner benchmark (docs/DESIGN.md §8): s/Mpx and peak RSS of `cbem-run infer` at its default
-# settings, with the seeded last-stage 2x pass (--upscaled-pass last) and with --scales 1 on a
+# settings (scales 1 and 1.75), at the previous default --scales 1,2, with the seeded last-stage
+# upscaled pass (--upscaled-pass last) and with --scales 1 on a
 # SIZE x SIZE scene (default 2048) mirrored from the bundled sample pair, the default and
 # --scales 1 with each 3-D convolution kernel forced (--conv3d cbem / onnxruntime; the kernel
 # column says which one each row ran: the default, auto, picks by instruction set), then the core graph
@@ -46,6 +47,9 @@ printf '%-44s %10s %12s %12s\n' "configuration (${SIZE}x${SIZE}, $REPS runs)" "s
 for bin in "${RUNS[@]}"; do
     tag=""; [ "$bin" != "${RUNS[0]}" ] && tag=" [old]"
     row "default$tag" "$bin" "$T/scene"
+    if "$bin" infer --help | grep -q '1,1.75'; then
+        row "--scales 1,2 (default until stop 28)$tag" "$bin" "$T/scene" --scales 1,2
+    fi
     if [ -f "$MODEL/core_last.onnx" ] && "$bin" infer --help | grep -q upscaled-pass; then
         row "default, --upscaled-pass last$tag" "$bin" "$T/scene" --upscaled-pass last
     fi

@@ -44,7 +44,7 @@ __all__ = [
 INVALID: float = float(_native.CONTRACT["invalid"])
 
 PathLike = Union[str, "os.PathLike[str]"]
-Scales = Union[None, str, int, Sequence[int]]
+Scales = Union[None, str, float, Sequence[float]]
 
 
 def default_model_path() -> Path:
@@ -130,10 +130,10 @@ class Model:
         ``left``, ``right``: arrays H x W or H x W x C (C = 1, 3 or 4; a 4th band is alpha),
         uint8, uint16 (divided by 255 / 65535, as a file of that type) or float32 (already in
         [0, 1]). Options are those of ``cbem-run infer`` (``None`` keeps its default):
-        ``min_disp``/``max_disp`` the search range, ``scales`` (e.g. ``"auto"``, ``1`` or
-        ``[1, 2]``), ``wmf_radius`` (0 turns the post-filter off), ``tile`` and ``margin``,
-        ``lr_fill``, ``upscaled_pass`` (``"full"``, the default, or ``"last"``: the seeded
-        last-stage 2x pass). ``nodata``: a raw value that marks pixels without data when every band
+        ``min_disp``/``max_disp`` the search range, ``scales`` (e.g. ``"auto"``, ``1``,
+        ``[1, 2]`` or ``[1, 1.75]``: multiples of 0.25 from 1 to 4), ``wmf_radius`` (0 turns
+        the post-filter off), ``tile`` and ``margin``, ``lr_fill``, ``upscaled_pass``
+        (``"full"``, the default, or ``"last"``: the seeded last-stage upscaled pass). ``nodata``: a raw value that marks pixels without data when every band
         holds it (alpha 0 does too); they stay out of the statistics and come out
         :data:`INVALID`.
 

@@ -199,15 +199,16 @@ fn settings(
             .map_err(|m| input_err(py, format!("upscaled_pass: {m}")))?;
     }
     if let Some(sc) = scales {
-        let text = if let Ok(v) = sc.extract::<Vec<usize>>() {
+        // numbers print as the scale grammar reads them (2.0 as "2", 1.5 as "1.5")
+        let text = if let Ok(v) = sc.extract::<String>() {
+            v
+        } else if let Ok(v) = sc.extract::<Vec<f64>>() {
             v.iter()
                 .map(|f| f.to_string())
                 .collect::<Vec<_>>()
                 .join(",")
-        } else if let Ok(v) = sc.extract::<usize>() {
-            v.to_string()
         } else {
-            sc.extract::<String>()?
+            sc.extract::<f64>()?.to_string()
         };
         s.scales = text
             .parse::<ScaleChoice>()

@@ -25,8 +25,9 @@ def model():
         (("--tile", "128", "--margin", "64", "--min-disp", "-40", "--max-disp", "24"),
          {"tile": 128, "margin": 64, "min_disp": -40, "max_disp": 24}),
         (("--upscaled-pass", "last"), {"upscaled_pass": "last"}),
+        (("--scales", "1,1.75"), {"scales": [1, 1.75]}),
     ],
-    ids=["default", "raw-single-scale", "tiled-shifted-range", "seeded-2x-pass"],
+    ids=["default", "raw-single-scale", "tiled-shifted-range", "seeded-2x-pass", "fractional-scale"],
 )
 def test_match_equals_cbem_run(model, pair, cbem_run, tmp_path, flags, options):
     left, right = pair

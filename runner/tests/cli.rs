@@ -499,6 +499,22 @@ fn scales_run_the_core_on_upsampled_views_and_fall_back_outside_their_range() {
     assert_eq!(doc["range"], serde_json::json!([-4.0, 4.0]));
     let disp = read_disparity(&out).unwrap();
     assert!(disp.data.iter().all(|&v| v == FIXTURE_DISP / 2.0));
+    // A fractional scale: 16 x 12 views become 24 x 18, the answer comes back in input pixels
+    // through the area mean (1e-6: float32 sums of weights that are multiples of 1/3).
+    let out = dir.path().join("d15.tif");
+    let res = infer(&l, &r, &out, &["--scales", "1.5", "--json"]);
+    let doc: serde_json::Value = serde_json::from_slice(&res.stdout).unwrap();
+    assert_eq!(doc["scales"], serde_json::json!([1.5]));
+    let lo = doc["range"][0].as_f64().unwrap();
+    assert!((lo + 8.0 / 1.5).abs() < 1e-6, "range {}", doc["range"]);
+    let disp = read_disparity(&out).unwrap();
+    assert_eq!((disp.width, disp.height), (W as usize, H as usize));
+    let want = FIXTURE_DISP / 1.5;
+    assert!(
+        disp.data.iter().all(|&v| (v - want).abs() < 1e-6),
+        "{:?}",
+        &disp.data[..4]
+    );
     // Scale 2 of the fixture's [-8, 8) is [-4, 4), nothing once shrunk by the guard: the
     // candidate never runs and the base answer stays, and the report says so.
     let out = dir.path().join("d12.tif");
@@ -512,7 +528,7 @@ fn scales_run_the_core_on_upsampled_views_and_fall_back_outside_their_range() {
     let res = infer(&l, &r, &dir.path().join("da.tif"), &["--json"]);
     let doc: serde_json::Value = serde_json::from_slice(&res.stdout).unwrap();
     assert_eq!(doc["scales"], serde_json::json!([1]));
-    for bad in ["0", "1,1", "x"] {
+    for bad in ["0", "1,1", "x", "1.3", "0.5"] {
         let out = dir.path().join("bad.tif");
         let res = infer(&l, &r, &out, &["--scales", bad]);
         assert_one_line_error(&res, "--scales");

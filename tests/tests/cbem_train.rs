@@ -10,7 +10,7 @@ use cbem_core::contract::CBEM_OUTPUT as OUTPUT;
 use cbem_core::manifest::{sha256_file, Manifest};
 use cbem_nn::cbem::CbemConfig;
 use cbem_runner::post::fusion::predict;
-use cbem_runner::post::WeightedMedian;
+use cbem_runner::post::{Scale, WeightedMedian};
 use cbem_tests::{abs_diff, run_onnx, textured_pair, write_untrained_run};
 use cbem_train::batch::plane_tensor;
 use cbem_train::cbem_training::{
@@ -212,7 +212,7 @@ fn cbem_with_the_lr_input_trains_on_a_model_folder_and_the_runner_feeds_it() {
         &pl,
         &pr,
         None,
-        &[1],
+        &[Scale::ONE],
         WeightedMedian::DEFAULT,
         1,
         None,

@@ -5,6 +5,7 @@ use cbem_core::manifest::Manifest;
 use cbem_core::metrics::DispStats;
 use cbem_core::synth::{domain, generate_pair};
 use cbem_runner::ort::Engine;
+use cbem_runner::post::Scale;
 use std::path::Path;
 
 #[test]
@@ -46,14 +47,15 @@ fn shipped_tiny_model_loads_verifies_and_beats_zero() {
 /// EPE of `models/default` on the two bundled `samples/city-c` pairs, as its model card states:
 /// the graph's output (`cbem-run eval --data samples/city-c --format us3d --scales 1
 /// --wmf-radius 0`); the post-filter with votes weighted by CBEM's score (`... --scales 1`) and
-/// with plain votes (`... --scales 1 --no-score-votes`); and the runner's default, scales 1 and 2
+/// with plain votes (`... --scales 1 --no-score-votes`); the runner's default, scales 1 and 1.75
 /// fused by the score-weighted post-filter (`cbem-run eval --data samples/city-c --format
-/// us3d`), 2 threads; and the same with the seeded last stage as the upscaled pass (`...
-/// --upscaled-pass last`).
+/// us3d`), 2 threads; the previous default, scales 1 and 2 (`... --scales 1,2`); and that with
+/// the seeded last stage as the upscaled pass (`... --scales 1,2 --upscaled-pass last`).
 const DEFAULT_CARD_EPE: f64 = 1.1488;
 const DEFAULT_CARD_EPE_FILTERED: f64 = 1.0088;
 const DEFAULT_CARD_EPE_FILTERED_PLAIN: f64 = 1.0452;
-const DEFAULT_CARD_EPE_FUSED: f64 = 0.9351;
+const DEFAULT_CARD_EPE_FUSED: f64 = 0.9379;
+const DEFAULT_CARD_EPE_FUSED_2X: f64 = 0.9351;
 const DEFAULT_CARD_EPE_FUSED_LAST: f64 = 0.9252;
 /// onnxruntime's kernels differ by CPU (AVX2 vs AVX-512 FMA) and thread count at the 1e-5 px
 /// level; the card rounds to 1e-3. 0.01 px absorbs both and still catches any change of weights,
@@ -85,13 +87,15 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
     let mut st_f = DispStats::default();
     let mut st_p = DispStats::default();
     let mut st_m = DispStats::default();
+    let mut st_2 = DispStats::default();
     let mut st_l = DispStats::default();
     let scales = cbem_runner::post::ScaleChoice::Auto.resolve(engine.has_cbem());
     assert_eq!(
         scales,
-        vec![1, 2],
+        vec![Scale::ONE, Scale::SEVEN_QUARTERS],
         "the runner's default for a model with CBEM"
     );
+    let scales_2x = [Scale::ONE, Scale::TWO];
     let pairs = cbem_core::dataset::list_pairs(
         &root.join("samples/city-c"),
         cbem_core::dataset::Format::Us3d,
@@ -128,42 +132,51 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
         .unwrap();
         st_f.accumulate(&f.data, &gt.data, dmin, dmax);
         // the runner's default: both scales, fused by the score-weighted filter
-        let fuse = |engine: &mut Engine, seeded: bool| {
+        let fuse = |engine: &mut Engine, scales: &[Scale], seeded: bool| {
             engine.set_seeded_upscale(seeded).unwrap();
             let m =
-                cbem_runner::post::predict(engine, &s.left, &s.right, None, &scales, post, 2, None)
+                cbem_runner::post::predict(engine, &s.left, &s.right, None, scales, post, 2, None)
                     .unwrap();
             engine.set_seeded_upscale(false).unwrap();
             m
         };
-        let m = fuse(&mut engine, false);
+        let m = fuse(&mut engine, &scales, false);
         assert_eq!(
             m.fused,
-            vec![2],
-            "the samples' disparities fit scale 2's range"
+            vec![Scale::SEVEN_QUARTERS],
+            "the samples' disparities fit scale 1.75's range"
         );
         assert!(m.score.data.iter().all(|v| (0.0..=1.0).contains(v)));
         st_m.accumulate(&m.disp.data, &gt.data, dmin, dmax);
-        // the same with the seeded last stage as the upscaled pass
-        let ml = fuse(&mut engine, true);
-        assert_eq!(ml.fused, vec![2]);
-        assert!(ml.disp.data != m.disp.data, "the seeded pass did not run");
+        // the previous default, 1 and 2, and that with the seeded last stage as the upscaled pass
+        let m2 = fuse(&mut engine, &scales_2x, false);
+        assert_eq!(m2.fused, vec![Scale::TWO]);
+        st_2.accumulate(&m2.disp.data, &gt.data, dmin, dmax);
+        let ml = fuse(&mut engine, &scales_2x, true);
+        assert_eq!(ml.fused, vec![Scale::TWO]);
+        assert!(ml.disp.data != m2.disp.data, "the seeded pass did not run");
         st_l.accumulate(&ml.disp.data, &gt.data, dmin, dmax);
     }
     eprintln!(
         "shipped default on samples/city-c: EPE {:.4}, post-filtered {:.4} (plain votes {:.4}), \
-         scales 1 and 2 fused {:.4} (seeded last-stage 2x pass {:.4})",
+         scales 1 and 1.75 fused {:.4}, 1 and 2 {:.4} (seeded last-stage 2x pass {:.4})",
         st.epe(),
         st_f.epe(),
         st_p.epe(),
         st_m.epe(),
+        st_2.epe(),
         st_l.epe()
     );
     for (what, got, card) in [
         (
-            "EPE with scales 1 and 2 fused",
+            "EPE with scales 1 and 1.75 fused",
             st_m.epe(),
             DEFAULT_CARD_EPE_FUSED,
+        ),
+        (
+            "EPE with scales 1 and 2 fused",
+            st_2.epe(),
+            DEFAULT_CARD_EPE_FUSED_2X,
         ),
         (
             "EPE with scales 1 and 2 fused, seeded 2x pass",

@@ -119,11 +119,12 @@ pub struct InferArgs {
     /// graph has the `left_stats`/`right_stats` inputs (older graphs are run as before).
     #[arg(long, value_enum, default_value_t = SceneStats::Auto)]
     pub scene_stats: SceneStats,
-    /// Input scales the core runs at, fused by the post-filter: a list such as 1 or 1,2 (the first
-    /// is the base run), or auto = 1,2 for a model with a CBEM graph (its score weighs the
-    /// scales' votes) and 1 otherwise. A scale s > 1 runs the core on views upsampled by s
-    /// (finer depth edges, 1/s of the range, s^2 the time) and is only used where the base run's
-    /// disparities lie well inside that range; see the model card for its measured effect.
+    /// Input scales the core runs at, fused by the post-filter: a list such as 1 or 1,2 or 1,1.75
+    /// (multiples of 0.25 from 1 to 4; the first is the base run), or auto = 1,1.75 for a model
+    /// with a CBEM graph (its score weighs the scales' votes) and 1 otherwise. A scale s > 1 runs
+    /// the core on views upsampled by s (finer depth edges, 1/s of the range, s^2 the time) and
+    /// is only used where the base run's disparities lie well inside that range; see the model
+    /// card for its measured effect.
     #[arg(long, value_name = "LIST", default_value = "auto")]
     pub scales: ScaleChoice,
     /// How the upscaled runs of a two-scale fusion compute their answer: full (the whole network
@@ -184,11 +185,12 @@ pub struct EvalArgs {
     /// the score (sigma) against |err| > 1 px, to this JSON file.
     #[arg(long, value_name = "REPORT.json")]
     pub report: Option<PathBuf>,
-    /// Input scales the core runs at, fused by the post-filter: a list such as 1 or 1,2 (the first
-    /// is the base run), or auto = 1,2 for a model with a CBEM graph (its score weighs the
-    /// scales' votes) and 1 otherwise. A scale s > 1 runs the core on views upsampled by s
-    /// (finer depth edges, 1/s of the range, s^2 the time) and is only used where the base run's
-    /// disparities lie well inside that range; see the model card for its measured effect.
+    /// Input scales the core runs at, fused by the post-filter: a list such as 1 or 1,2 or 1,1.75
+    /// (multiples of 0.25 from 1 to 4; the first is the base run), or auto = 1,1.75 for a model
+    /// with a CBEM graph (its score weighs the scales' votes) and 1 otherwise. A scale s > 1 runs
+    /// the core on views upsampled by s (finer depth edges, 1/s of the range, s^2 the time) and
+    /// is only used where the base run's disparities lie well inside that range; see the model
+    /// card for its measured effect.
     #[arg(long, value_name = "LIST", default_value = "auto")]
     pub scales: ScaleChoice,
     /// How the upscaled runs of a two-scale fusion compute their answer: full (the whole network

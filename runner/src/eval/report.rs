@@ -55,7 +55,7 @@ pub struct EvalSummary {
     /// The post-filter applied to every disparity (None: none).
     pub post_filter: Option<WeightedMedian>,
     /// Input scales the core ran at (the base first; see [`crate::post::ScaleChoice`]).
-    pub scales: Vec<usize>,
+    pub scales: Vec<crate::post::Scale>,
     /// Pairs on which a scale beyond the base was used (the others' disparities did not fit
     /// its range).
     pub fused_pairs: usize,

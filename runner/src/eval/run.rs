@@ -73,7 +73,7 @@ struct Gathered {
 /// The per-run constants of the pair loop.
 struct Ctx<'a> {
     job: &'a EvalJob,
-    scales: &'a [usize],
+    scales: &'a [crate::post::Scale],
     post: WeightedMedian,
     threads: usize,
     range: (f32, f32),
@@ -107,7 +107,7 @@ pub fn eval(job: &EvalJob, ort_lib: Option<&Path>, threads: usize) -> Result<Eva
     let scales = job.scales.resolve(engine.has_cbem());
     let load_ms = ms_since(t);
     let mr = engine.manifest().disparity_range;
-    let base_range = engine.range_at(scales[0]);
+    let base_range = engine.range_at(scales[0].factor());
     let range = (
         job.range.0.unwrap_or(base_range.0),
         job.range.1.unwrap_or(base_range.1),

@@ -56,7 +56,7 @@ pub struct InferReport {
     /// The post-filter applied to the disparity (None: none).
     pub post_filter: Option<WeightedMedian>,
     /// Input scales the core ran at (the base first).
-    pub scales: Vec<usize>,
+    pub scales: Vec<crate::post::Scale>,
     /// Tile runs on which a scale beyond the base was used.
     pub fused_tiles: usize,
     /// Graph runs (twice the tile count with a right disparity or LR mask).

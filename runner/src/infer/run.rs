@@ -161,7 +161,7 @@ pub struct SceneFacts {
 
 /// The run's settings derived from the job, the model and the scene.
 struct Setup {
-    scales: Vec<usize>,
+    scales: Vec<crate::post::Scale>,
     model_range: (f32, f32),
     range: (f32, f32),
     shift: i64,
@@ -179,7 +179,7 @@ impl Setup {
         let mr = engine.manifest().disparity_range;
         let scales = job.scales.resolve(engine.has_cbem());
         // the base run decides the range; other scales are only used where it fits theirs
-        let model_range = engine.range_at(scales[0]);
+        let model_range = engine.range_at(scales[0].factor());
         let (range, shift) = resolve_range(model_range, job.range)?;
         check_scene((w, h), job.tile, model, engine.manifest().min_size)?;
         // Widen by the model's full native range: the graph builds its cost volume over all of
@@ -557,12 +557,15 @@ const MIN_GRAPH_BYTES_PER_PIXEL: u64 = 512;
 /// Refuses a tiling whose largest window (at the largest scale) cannot fit in the memory this
 /// process can get, before anything is read: a whole-scene tile of a 30000 px scene would
 /// otherwise end in an allocation abort.
-fn check_memory(plan: &Plan, scales: &[usize]) -> Result<()> {
+fn check_memory(plan: &Plan, scales: &[crate::post::Scale]) -> Result<()> {
     let (ww, wh) = plan.max_window();
-    let s = scales.iter().copied().max().unwrap_or(1) as u64;
-    let need = (ww as u64)
-        .saturating_mul(wh as u64)
-        .saturating_mul(s * s)
+    let s = scales
+        .iter()
+        .copied()
+        .max()
+        .unwrap_or(crate::post::Scale::ONE);
+    let need = (s.size(ww) as u64)
+        .saturating_mul(s.size(wh) as u64)
         .saturating_mul(MIN_GRAPH_BYTES_PER_PIXEL);
     match cbem_core::sys::available_memory_bytes() {
         Some(avail) if need > avail => Err(crate::error::Error::Param {

@@ -362,10 +362,10 @@ impl Engine {
     }
 
     /// The disparity range [min, max) in input pixels the core can answer on views upsampled by
-    /// `scale` (its manifest range / `scale`).
-    pub fn range_at(&self, scale: usize) -> (f32, f32) {
+    /// `factor` (its manifest range / `factor`).
+    pub fn range_at(&self, factor: f32) -> (f32, f32) {
         let r = self.manifest.disparity_range;
-        let s = scale.max(1) as f32;
+        let s = factor.max(1.0);
         (r.min / s, r.max / s)
     }
 

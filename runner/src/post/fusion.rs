@@ -13,6 +13,7 @@
 
 use super::lr::{filter_pair, votes_for};
 use super::median::{plane_std, usable, weighted_median_fused, WeightedMedian};
+use super::scale::Scale;
 use super::scaled::{core_scaled, core_scaled_in, right_scaled};
 use crate::error::{Error, Param, ParamProblem, Result};
 use crate::ort::{Engine, ViewStats};
@@ -27,10 +28,12 @@ pub const GUARD_PX: f32 = 4.0;
 /// validity and the range; the others are candidates fused into it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum ScaleChoice {
-    /// 1 and 2 for a model with a CBEM graph (whose score weighs the scales' votes), else 1.
+    /// 1 and 1.75 for a model with a CBEM graph (whose score weighs the scales' votes), else 1.
+    /// 1.75 rather than 2: within 2 % of the 2x run's fused EPE on every measured set, in 0.85x
+    /// the time of the whole run (docs/DESIGN.md §8).
     Auto,
-    /// These factors, the base first.
-    List(Vec<usize>),
+    /// These scales, the base first.
+    List(Vec<Scale>),
 }
 
 impl std::str::FromStr for ScaleChoice {
@@ -42,11 +45,9 @@ impl std::str::FromStr for ScaleChoice {
         }
         let list = s
             .split(',')
-            .map(|t| match t.trim().parse::<usize>() {
-                Ok(f) if (1..=4).contains(&f) => Ok(f),
-                _ => Err(format!(
-                    "scale {t:?} is not an integer from 1 to 4 (give e.g. 1 or 1,2 or auto)"
-                )),
+            .map(|t| {
+                t.parse::<Scale>()
+                    .map_err(|m| format!("{m} (give e.g. 1 or 1,2 or 1,1.75 or auto)"))
             })
             .collect::<std::result::Result<Vec<_>, _>>()?;
         for (i, f) in list.iter().enumerate() {
@@ -59,11 +60,11 @@ impl std::str::FromStr for ScaleChoice {
 }
 
 impl ScaleChoice {
-    /// The factors for a model with or without a CBEM graph.
-    pub fn resolve(&self, has_cbem: bool) -> Vec<usize> {
+    /// The scales for a model with or without a CBEM graph.
+    pub fn resolve(&self, has_cbem: bool) -> Vec<Scale> {
         match self {
-            ScaleChoice::Auto if has_cbem => vec![1, 2],
-            ScaleChoice::Auto => vec![1],
+            ScaleChoice::Auto if has_cbem => vec![Scale::ONE, Scale::SEVEN_QUARTERS],
+            ScaleChoice::Auto => vec![Scale::ONE],
             ScaleChoice::List(l) => l.clone(),
         }
     }
@@ -71,7 +72,7 @@ impl ScaleChoice {
 
 /// One line for text reports: the scales, and on how many of `runs` tiles or pairs the scales
 /// beyond the base were used.
-pub fn describe(scales: &[usize], fused: usize, runs: usize, what: &str) -> String {
+pub fn describe(scales: &[Scale], fused: usize, runs: usize, what: &str) -> String {
     let list = scales
         .iter()
         .map(|s| s.to_string())
@@ -93,7 +94,7 @@ pub struct Prediction {
     /// fused disparity itself, with the base run's sigma (the base sigma without CBEM).
     pub score: Plane,
     /// The candidate scales (beyond the base) that this tile used.
-    pub fused: Vec<usize>,
+    pub fused: Vec<Scale>,
 }
 
 /// Whether the 1st and 99th percentiles of the valid values lie in [lo, hi).
@@ -122,7 +123,7 @@ pub fn predict(
     left: &Plane,
     right: &Plane,
     stats: Option<(ViewStats, ViewStats)>,
-    scales: &[usize],
+    scales: &[Scale],
     p: WeightedMedian,
     threads: usize,
     region: Option<(usize, usize, usize, usize)>,
@@ -156,7 +157,7 @@ pub fn predict(
     });
     let cands = candidates(engine, left, right, stats, extra, (&d0, &sigma0, dr0), need)?;
     if cands.is_empty() {
-        let known = dr0.filter(|_| base == 1);
+        let known = dr0.filter(|_| base.is_one());
         let disp = filter_pair(
             engine,
             left,
@@ -175,7 +176,7 @@ pub fn predict(
             fused: Vec::new(),
         });
     }
-    let fused: Vec<usize> = cands.iter().map(|c| c.scale).collect();
+    let fused: Vec<Scale> = cands.iter().map(|c| c.scale).collect();
     let region = region.unwrap_or((0, d0.width, 0, d0.height));
     let disp = if p.radius == 0 {
         lowest_score(d0, &s0, &cands, region)
@@ -196,7 +197,7 @@ pub fn predict(
 
 /// One scale's answer in a fusion.
 struct Candidate {
-    scale: usize,
+    scale: Scale,
     disp: Plane,
     score: Plane,
     /// 1 where both the base and this candidate's disparity lie well inside its range, else 0;
@@ -213,13 +214,13 @@ fn candidates(
     left: &Plane,
     right: &Plane,
     stats: Option<(ViewStats, ViewStats)>,
-    extra: &[usize],
+    extra: &[Scale],
     (d0, sigma0, dr0): (&Plane, &Plane, Option<&Plane>),
     need: Option<(usize, usize, usize, usize)>,
 ) -> Result<Vec<Candidate>> {
     let mut cands = Vec::new();
     for &s in extra {
-        let (lo, hi) = engine.range_at(s);
+        let (lo, hi) = engine.range_at(s.factor());
         let (lo, hi) = (lo + GUARD_PX, hi - GUARD_PX);
         if !spread_inside(&d0.data, lo, hi) {
             continue;
@@ -353,12 +354,20 @@ mod tests {
         assert_eq!("auto".parse::<ScaleChoice>(), Ok(ScaleChoice::Auto));
         assert_eq!(
             "1, 2".parse::<ScaleChoice>(),
-            Ok(ScaleChoice::List(vec![1, 2]))
+            Ok(ScaleChoice::List(vec![Scale::ONE, Scale::TWO]))
         );
-        assert_eq!(ScaleChoice::Auto.resolve(true), vec![1, 2]);
-        assert_eq!(ScaleChoice::Auto.resolve(false), vec![1]);
-        assert_eq!(ScaleChoice::List(vec![2]).resolve(true), vec![2]);
-        for bad in ["0", "5", "1,x", "", "1,1", "1.5"] {
+        assert_eq!(
+            "1,1.5".parse::<ScaleChoice>(),
+            Ok(ScaleChoice::List(vec![Scale::ONE, Scale::THREE_HALVES]))
+        );
+        assert_eq!(
+            ScaleChoice::Auto.resolve(true),
+            vec![Scale::ONE, Scale::SEVEN_QUARTERS]
+        );
+        assert_eq!(ScaleChoice::Auto.resolve(false), vec![Scale::ONE]);
+        let two = vec![Scale::TWO];
+        assert_eq!(ScaleChoice::List(two.clone()).resolve(true), two);
+        for bad in ["0", "5", "1,x", "", "1,1", "1.3", "1,1.50,1.5"] {
             assert!(bad.parse::<ScaleChoice>().is_err(), "{bad:?} parsed");
         }
     }

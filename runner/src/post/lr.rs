@@ -1,6 +1,7 @@
 //! Left-right consistency: the check itself, and the post-filter's votes and runs that rest on it.
 
 use super::median::{plane_std, score_votes, weighted_median_in, WeightedMedian};
+use super::scale::Scale;
 use super::scaled::right_scaled;
 use crate::error::Result;
 use crate::ort::{Engine, ViewStats};
@@ -76,7 +77,17 @@ pub fn filter_pair(
         return Ok(disp);
     }
     let guide_std = stats.map_or_else(|| plane_std(left), |(a, _)| a.std);
-    let votes = votes_for(engine, left, right, &disp, score, stats, p, 1, known_right)?;
+    let votes = votes_for(
+        engine,
+        left,
+        right,
+        &disp,
+        score,
+        stats,
+        p,
+        Scale::ONE,
+        known_right,
+    )?;
     let region = region.unwrap_or((0, disp.width, 0, disp.height));
     Ok(weighted_median_in(
         &disp,
@@ -102,7 +113,7 @@ pub fn votes_for(
     score: Option<&Plane>,
     stats: Option<(ViewStats, ViewStats)>,
     p: WeightedMedian,
-    scale: usize,
+    scale: Scale,
     known_right: Option<&Plane>,
 ) -> Result<Option<Vec<f32>>> {
     let mut votes: Option<Vec<f32>> = None;

@@ -1,12 +1,15 @@
-//! Integer-factor resampling of planes, for running the core graph on upsampled views.
+//! Resampling of planes by an input scale, for running the core graph on upsampled views.
 //!
 //! The core's finest stage works at 1/2 resolution, so on views upsampled by 2 it resolves
 //! depth edges at the input's full resolution (see [`super::fusion`]). Upsampling is bicubic
 //! (Keys' kernel with a = -0.75, pixel centres at half-integers, edges replicated: what OpenCV's
-//! `INTER_CUBIC` does, on which the gain was first measured); downsampling back is the mean of
-//! each factor x factor block, the exact inverse of a box-filtered upsampling and the average of
-//! the disparities the finer grid found inside each output pixel.
+//! `INTER_CUBIC` does, on which the gain was first measured); downsampling back is the mean over
+//! each output pixel's footprint (a whole factor x factor block for whole scales), the exact
+//! inverse of a box-filtered upsampling and the average of the disparities the finer grid found
+//! inside each output pixel. A fractional scale's footprint covers parts of pixels, weighted by
+//! their overlap (OpenCV's `INTER_AREA`).
 
+use super::scale::Scale;
 use cbem_core::plane::Plane;
 
 /// Keys' cubic convolution coefficient (OpenCV's choice; Catmull-Rom would be -0.5).
@@ -19,13 +22,15 @@ fn cubic_taps(t: f32) -> [f32; 4] {
     [far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)]
 }
 
-/// For each output index of a 1-D upsampling by `factor` of `n` samples: the four clamped source
+/// For each output index of a 1-D upsampling of `n` samples to `out`: the four clamped source
 /// indices and their weights.
-fn taps_1d(n: usize, factor: usize) -> Vec<([usize; 4], [f32; 4])> {
+fn taps_1d(n: usize, out: usize) -> Vec<([usize; 4], [f32; 4])> {
     let last = n as isize - 1;
-    (0..n * factor)
+    // exact for whole factors, so their sample positions are those of a plain factor division
+    let ratio = out as f32 / n as f32;
+    (0..out)
         .map(|i| {
-            let x = (i as f32 + 0.5) / factor as f32 - 0.5;
+            let x = (i as f32 + 0.5) / ratio - 0.5;
             let x0 = x.floor();
             let w = cubic_taps(x - x0);
             let x0 = x0 as isize;
@@ -35,16 +40,16 @@ fn taps_1d(n: usize, factor: usize) -> Vec<([usize; 4], [f32; 4])> {
         .collect()
 }
 
-/// The plane upsampled by an integer `factor` (1 returns a copy), bicubic, separable.
-pub fn upsample_cubic(p: &Plane, factor: usize) -> Plane {
-    assert!(factor >= 1, "upsampling factor must be at least 1");
-    if factor == 1 {
+/// The plane upsampled by `scale` to [`Scale::size`] of each axis (1 returns a copy), bicubic,
+/// separable.
+pub fn upsample_cubic(p: &Plane, scale: Scale) -> Plane {
+    if scale.is_one() {
         return p.clone();
     }
     let (w, h) = (p.width, p.height);
-    let (ow, oh) = (w * factor, h * factor);
-    let tx = taps_1d(w, factor);
-    let ty = taps_1d(h, factor);
+    let (ow, oh) = (scale.size(w), scale.size(h));
+    let tx = taps_1d(w, ow);
+    let ty = taps_1d(h, oh);
     // rows first: h x ow
     let mut rows = vec![0f32; h * ow];
     for y in 0..h {
@@ -108,6 +113,59 @@ pub fn downsample_mean(p: &Plane, factor: usize, gain: f32) -> Plane {
     Plane::new(ow, oh, out)
 }
 
+/// The plane reduced to `w` x `h`: the mean over each output pixel's footprint, times `gain`.
+/// Sizes that divide exactly take [`downsample_mean`]'s whole blocks; others weigh the pixels a
+/// footprint covers by their overlap. A NaN inside a footprint makes that output NaN (a pixel
+/// an upscaled run left uncomputed).
+pub fn downsample_to(p: &Plane, w: usize, h: usize, gain: f32) -> Plane {
+    assert!(w >= 1 && h >= 1 && p.width >= w && p.height >= h);
+    let k = p.width / w;
+    if p.width == k * w && p.height == k * h {
+        return downsample_mean(p, k, gain);
+    }
+    let fx = footprints(p.width, w);
+    let fy = footprints(p.height, h);
+    let mut rows = vec![0f32; p.height * w];
+    for y in 0..p.height {
+        let src = &p.data[y * p.width..(y + 1) * p.width];
+        for (o, (i0, wt)) in rows[y * w..(y + 1) * w].iter_mut().zip(&fx) {
+            *o = wt.iter().zip(&src[*i0..]).map(|(a, b)| a * b).sum();
+        }
+    }
+    let mut out = vec![0f32; w * h];
+    for (y, (i0, wt)) in fy.iter().enumerate() {
+        let dst = &mut out[y * w..(y + 1) * w];
+        for (k, c) in wt.iter().enumerate() {
+            let src = &rows[(i0 + k) * w..(i0 + k + 1) * w];
+            for (o, &s) in dst.iter_mut().zip(src) {
+                *o += c * s;
+            }
+        }
+    }
+    out.iter_mut().for_each(|v| *v *= gain);
+    Plane::new(w, h, out)
+}
+
+/// For each of `out` samples of an axis of `n`: the first source index its footprint covers and
+/// the weights of the covered sources (overlap / footprint length, summing to 1).
+fn footprints(n: usize, out: usize) -> Vec<(usize, Vec<f32>)> {
+    let r = n as f64 / out as f64;
+    (0..out)
+        .map(|j| {
+            let (a, b) = (j as f64 * r, ((j + 1) as f64 * r).min(n as f64));
+            let i0 = a.floor() as usize;
+            let i1 = (b.ceil() as usize).min(n);
+            let wt = (i0..i1)
+                .map(|i| ((b.min(i as f64 + 1.0) - a.max(i as f64)) / r) as f32)
+                .collect::<Vec<_>>();
+            // drop a vanishing last overlap (rounding), so that a NaN outside the footprint
+            // does not leak in through a zero weight
+            let keep = wt.iter().rposition(|&v| v > 1e-6).map_or(0, |k| k + 1);
+            (i0, wt[..keep].to_vec())
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -148,7 +206,7 @@ mod tests {
     #[test]
     fn upsampling_matches_opencv_and_keeps_constants() {
         let c = Plane::new(5, 4, vec![0.375; 20]);
-        let u = upsample_cubic(&c, 2);
+        let u = upsample_cubic(&c, Scale::TWO);
         assert_eq!((u.width, u.height), (10, 8));
         assert!(u.data.iter().all(|&v| (v - 0.375).abs() < 1e-6));
         // cv2.resize(a, (8, 6), interpolation=cv2.INTER_CUBIC) of this float32 array, OpenCV
@@ -167,20 +225,21 @@ mod tests {
             0.8064514, 0.3394791, 0.4520553, 0.6451187, 0.4935577, 0.0615326, 0.2057297, 0.8392837,
             1.2193009,
         ];
-        let u = upsample_cubic(&a, 2);
+        let u = upsample_cubic(&a, Scale::TWO);
         for (i, (&g, &w)) in u.data.iter().zip(&want).enumerate() {
             // 1e-5: float32 rounding of a 16-tap sum, and the 7 printed digits
             assert!((g - w).abs() < 1e-5, "pixel {i}: {g} vs OpenCV {w}");
         }
         let p = ramp(12, 10);
-        assert_eq!(upsample_cubic(&p, 1), p);
+        assert_eq!(upsample_cubic(&p, Scale::ONE), p);
     }
 
     #[test]
     fn block_mean_inverts_upsampling_of_a_ramp_and_scales() {
         let p = ramp(12, 10);
         for f in [2usize, 3] {
-            let back = downsample_mean(&upsample_cubic(&p, f), f, 1.0);
+            let s: Scale = f.to_string().parse().unwrap();
+            let back = downsample_mean(&upsample_cubic(&p, s), f, 1.0);
             assert_eq!((back.width, back.height), (12, 10));
             // exact inside; the replicated border bends the ramp near the edges
             for y in 2..8 {
@@ -193,5 +252,39 @@ mod tests {
         let two = Plane::new(4, 2, vec![2.0, 4.0, 6.0, 8.0, 2.0, 4.0, 6.0, 8.0]);
         let d = downsample_mean(&two, 2, 0.5);
         assert_eq!(d.data, vec![1.5, 3.5]);
+    }
+
+    /// 1.5x: the area mean of the cubic upsampling gives a ramp back inside, the area mean keeps
+    /// constants and the total, and it propagates NaN only into the footprints that hold it.
+    #[test]
+    fn fractional_scales_round_trip_a_ramp_and_keep_nan_local() {
+        let p = ramp(12, 10);
+        let up = upsample_cubic(&p, Scale::THREE_HALVES);
+        assert_eq!((up.width, up.height), (18, 15));
+        let back = downsample_to(&up, 12, 10, 1.0);
+        for y in 2..8 {
+            for x in 2..10 {
+                let (a, b) = (back.get(x, y), p.get(x, y));
+                // Keys' a = -0.75 reproduces a linear function only at phases 0 and 1/2: at
+                // others it is off by up to 0.048 of the slope per axis (the ramp's: 0.25 and
+                // 0.125 per px), which the 1.5x phases 1/6 and 5/6 reach.
+                assert!((a - b).abs() < 0.048 * 0.375, "({x}, {y}): {a} vs {b}");
+            }
+        }
+        let c = downsample_to(&Plane::new(7, 5, vec![0.25; 35]), 5, 3, 2.0);
+        assert!(c.data.iter().all(|&v| (v - 0.5).abs() < 1e-6));
+        // the footprints tile the source: means are kept (1e-5: float32 sums)
+        let mean = |p: &Plane| p.data.iter().sum::<f32>() / p.data.len() as f32;
+        let r = ramp(7, 5);
+        assert!((mean(&downsample_to(&r, 4, 3, 1.0)) - mean(&r)).abs() < 1e-5);
+        // output 1 of an axis of 3 -> 2 covers sources [1.5, 3): source 0 stays outside
+        let mut q = Plane::new(3, 3, vec![1.0; 9]);
+        q.data[0] = f32::NAN;
+        let d = downsample_to(&q, 2, 2, 1.0);
+        assert!(d.get(0, 0).is_nan());
+        assert_eq!((d.get(1, 0), d.get(0, 1), d.get(1, 1)), (1.0, 1.0, 1.0));
+        // whole factors take the block mean
+        let e = ramp(8, 6);
+        assert_eq!(downsample_to(&e, 4, 3, 0.5), downsample_mean(&e, 2, 0.5));
     }
 }

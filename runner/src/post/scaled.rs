@@ -1,8 +1,9 @@
 //! The core run on views upsampled by an integer scale, its answers brought back to the input's
 //! pixels (see [`super::resample`] for why bicubic up and block means down).
 
-use super::resample::{downsample_mean, upsample_cubic, upsample_nearest};
-use crate::error::{Error, Param, ParamProblem, Result};
+use super::resample::{downsample_to, upsample_cubic};
+use super::scale::Scale;
+use crate::error::Result;
 use crate::infer::plan::{run_tile, spans_in, Plan, DEFAULT_MARGIN};
 use crate::ort::{Engine, ViewStats};
 use cbem_core::plane::Plane;
@@ -14,15 +15,15 @@ use std::borrow::Cow;
 pub const PIECE_MIN_PX: usize = 1 << 20;
 
 /// The core graph's (disparity, sigma) for the pair with the core run on the views upsampled by
-/// the integer `scale` (bicubic); both come back as the mean of each scale x scale block divided
-/// by `scale`, in pixels of the input. The disparities the core can answer shrink to its
+/// `scale` (bicubic); both come back as the mean over each input pixel's footprint divided by
+/// the horizontal scale, in pixels of the input. The disparities the core can answer shrink to its
 /// range / `scale` (see [`Engine::range_at`]).
 pub fn core_scaled(
     engine: &mut Engine,
     left: &Plane,
     right: &Plane,
     stats: Option<(ViewStats, ViewStats)>,
-    scale: usize,
+    scale: Scale,
 ) -> Result<(Plane, Plane)> {
     core_scaled_in(engine, left, right, stats, scale, None, None)
 }
@@ -68,19 +69,14 @@ pub fn core_scaled_in(
     left: &Plane,
     right: &Plane,
     stats: Option<(ViewStats, ViewStats)>,
-    scale: usize,
+    scale: Scale,
     region: Region,
     seed: Seed<'_>,
 ) -> Result<(Plane, Plane)> {
-    if scale == 0 {
-        return Err(Error::Param {
-            param: Param::Scales,
-            problem: ParamProblem::Zero,
-        });
-    }
     // Checked at the input's size, so that a message names the sizes the caller gave.
     engine.check_pair(left, right)?;
-    let (lu, ru) = if scale > 1 {
+    let up = !scale.is_one();
+    let (lu, ru) = if up {
         (
             Cow::Owned(upsample_cubic(left, scale)),
             Cow::Owned(upsample_cubic(right, scale)),
@@ -88,20 +84,33 @@ pub fn core_scaled_in(
     } else {
         (Cow::Borrowed(left), Cow::Borrowed(right))
     };
-    let seed = seed.filter(|_| scale > 1 && engine.seeded_upscale());
-    let (mut disparity, mut sigma) = if scale > 1 {
+    let seed = seed.filter(|_| up && engine.seeded_upscale());
+    // the exact ratios of the upsampled sizes (the scale itself for whole scales)
+    let rx = lu.width as f64 / left.width as f64;
+    let ry = lu.height as f64 / left.height as f64;
+    let (mut disparity, mut sigma) = if up {
         let budget = (left.width * left.height).max(PIECE_MIN_PX);
-        let up = region.map(|(x0, x1, y0, y1)| (x0 * scale, x1 * scale, y0 * scale, y1 * scale));
-        let seed = seed.map(|s| (s, scale));
+        let span = |a: usize, b: usize, r: f64, n: usize| {
+            (
+                (a as f64 * r).floor() as usize,
+                ((b as f64 * r).ceil() as usize).min(n),
+            )
+        };
+        let up = region.map(|(x0, x1, y0, y1)| {
+            let (ux0, ux1) = span(x0, x1, rx, lu.width);
+            let (uy0, uy1) = span(y0, y1, ry, lu.height);
+            (ux0, ux1, uy0, uy1)
+        });
+        let seed = seed.map(|s| (s, (rx, ry)));
         core_in_pieces(engine, &lu, &ru, stats, budget, up, seed)?
     } else {
         engine.core(&lu, &ru, stats)?
     };
     drop((lu, ru));
-    if scale > 1 {
-        let gain = 1.0 / scale as f32;
-        disparity = downsample_mean(&disparity, scale, gain);
-        sigma = downsample_mean(&sigma, scale, gain);
+    if up {
+        let gain = (1.0 / rx) as f32;
+        disparity = downsample_to(&disparity, left.width, left.height, gain);
+        sigma = downsample_to(&sigma, left.width, left.height, gain);
     }
     Ok((disparity, sigma))
 }
@@ -114,7 +123,7 @@ pub fn right_scaled(
     left: &Plane,
     right: &Plane,
     stats: Option<(ViewStats, ViewStats)>,
-    scale: usize,
+    scale: Scale,
 ) -> Result<Plane> {
     let swapped = stats.map(|(a, b)| (b, a));
     let (dr, _) = core_scaled(engine, &right.flip_x(), &left.flip_x(), swapped, scale)?;
@@ -134,17 +143,17 @@ fn core_in_pieces(
     stats: Option<(ViewStats, ViewStats)>,
     budget: usize,
     region: Region,
-    seed: Option<((&Plane, &Plane), usize)>,
+    seed: Option<((&Plane, &Plane), Ratio)>,
 ) -> Result<(Plane, Plane)> {
     let (w, h) = (left.width, left.height);
-    let (dmin, dmax) = engine.range_at(1);
+    let (dmin, dmax) = engine.range_at(1.0);
     let margin = DEFAULT_MARGIN;
     let reach = (dmax.max(0.0).ceil() + (-dmin).max(0.0).ceil()) as usize;
     let tile = sub_tile(budget, margin, reach);
     if w * h <= budget || !engine.has_stats() || tile >= w.max(h) {
         return match seed {
-            Some((base, k)) => {
-                let (sd, ss) = seed_window(base, k, (0, 0), (w, h));
+            Some((base, r)) => {
+                let (sd, ss) = seed_window(base, r, (0, 0), (w, h));
                 engine.core_last(left, right, stats, &sd, &ss)
             }
             None => engine.core(left, right, stats),
@@ -161,11 +170,11 @@ fn core_in_pieces(
         for cols in spans_in(rx0, rx1, tile) {
             // the window's origin, from where the tile's interior lies inside it
             let mut run = |a: &Plane, b: &Plane, (ix, _, iy, _): (usize, usize, usize, usize)| {
-                let Some((base, k)) = seed else {
+                let Some((base, r)) = seed else {
                     return engine.core(a, b, Some(stats));
                 };
                 let origin = (cols.0 - ix, rows.0 - iy);
-                let (sd, ss) = seed_window(base, k, origin, (a.width, a.height));
+                let (sd, ss) = seed_window(base, r, origin, (a.width, a.height));
                 engine.core_last(a, b, Some(stats), &sd, &ss)
             };
             let t = run_tile(&plan, &mut l, &mut r, cols, rows, 0, &mut run)?;
@@ -180,20 +189,30 @@ fn core_in_pieces(
     Ok((Plane::new(w, h, disp), Plane::new(w, h, sigma)))
 }
 
+/// Upsampled over base pixels, per axis (x, y): the scale for whole scales.
+type Ratio = (f64, f64);
+
 /// The seed of the upscaled window at `(x0, y0)`, `(w, h)` (upscaled pixels) from the base run's
-/// (disparity, sigma): the base pixels under it, each repeated over a k x k block with its
-/// value times k. Built per window so that no whole-window seed is held (docs/DESIGN.md §8).
+/// (disparity, sigma): each upscaled pixel takes the base pixel under its centre, its value
+/// times the horizontal ratio (for a whole scale k: each base pixel repeated over a k x k block,
+/// times k). Built per window so that no whole-window seed is held (docs/DESIGN.md §8).
 fn seed_window(
     (d, s): (&Plane, &Plane),
-    k: usize,
+    (rx, ry): Ratio,
     (x0, y0): (usize, usize),
     (w, h): (usize, usize),
 ) -> (Plane, Plane) {
-    let (bx, by) = (x0 / k, y0 / k);
-    let bw = ((x0 + w).div_ceil(k)).min(d.width) - bx;
-    let bh = ((y0 + h).div_ceil(k)).min(d.height) - by;
-    let (ox, oy) = (x0 - bx * k, y0 - by * k);
-    let up = |p: &Plane| upsample_nearest(&p.crop(bx, by, bw, bh), k, k as f32).crop(ox, oy, w, h);
+    let under = |i: usize, r: f64, n: usize| (((i as f64 + 0.5) / r) as usize).min(n - 1);
+    let xs: Vec<usize> = (x0..x0 + w).map(|x| under(x, rx, d.width)).collect();
+    let gain = rx as f32;
+    let up = |p: &Plane| {
+        let mut out = Vec::with_capacity(w * h);
+        for y in y0..y0 + h {
+            let row = &p.data[under(y, ry, p.height) * p.width..];
+            out.extend(xs.iter().map(|&x| row[x] * gain));
+        }
+        Plane::new(w, h, out)
+    };
     (up(d), up(s))
 }
 
@@ -229,6 +248,8 @@ fn plane_stats(p: &Plane) -> ViewStats {
 mod tests {
     use super::*;
 
+    use crate::post::resample::upsample_nearest;
+
     /// A window's seed is the crop of the whole upsampled seed, at even and odd origins.
     #[test]
     fn seed_window_is_the_crop_of_the_whole_upsampled_seed() {
@@ -237,7 +258,7 @@ mod tests {
         let s = Plane::new(w, h, (0..w * h).map(|i| 1.0 + (i % 4) as f32).collect());
         let whole = (upsample_nearest(&d, 2, 2.0), upsample_nearest(&s, 2, 2.0));
         for (origin, size) in [((0, 0), (14, 10)), ((3, 1), (9, 8)), ((4, 2), (10, 7))] {
-            let (wd, ws) = seed_window((&d, &s), 2, origin, size);
+            let (wd, ws) = seed_window((&d, &s), (2.0, 2.0), origin, size);
             assert_eq!(wd, whole.0.crop(origin.0, origin.1, size.0, size.1));
             assert_eq!(ws, whole.1.crop(origin.0, origin.1, size.0, size.1));
         }
