@@ -158,10 +158,11 @@ fn footprints(n: usize, out: usize) -> Vec<(usize, Vec<f32>)> {
             let wt = (i0..i1)
                 .map(|i| ((b.min(i as f64 + 1.0) - a.max(i as f64)) / r) as f32)
                 .collect::<Vec<_>>();
-            // drop a vanishing last overlap (rounding), so that a NaN outside the footprint
-            // does not leak in through a zero weight
-            let keep = wt.iter().rposition(|&v| v > 1e-6).map_or(0, |k| k + 1);
-            (i0, wt[..keep].to_vec())
+            // drop vanishing overlaps at either end (rounding of j * r), so that a NaN outside
+            // the footprint does not leak in through a zero weight
+            let first = wt.iter().position(|&v| v > 1e-6).unwrap_or(0);
+            let keep = wt.iter().rposition(|&v| v > 1e-6).map_or(first, |k| k + 1);
+            (i0 + first, wt[first..keep].to_vec())
         })
         .collect()
 }
@@ -283,6 +284,11 @@ mod tests {
         let d = downsample_to(&q, 2, 2, 1.0);
         assert!(d.get(0, 0).is_nan());
         assert_eq!((d.get(1, 0), d.get(0, 1), d.get(1, 1)), (1.0, 1.0, 1.0));
+        // an inexact ratio (898 / 513): every footprint's weights sum to 1 and start inside it
+        for (i0, wt) in footprints(898, 513) {
+            assert!((wt.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+            assert!(wt[0] > 1e-6 && i0 < 898);
+        }
         // whole factors take the block mean
         let e = ramp(8, 6);
         assert_eq!(downsample_to(&e, 4, 3, 0.5), downsample_mean(&e, 2, 0.5));
