@@ -14,7 +14,7 @@ use super::report::{InferReport, InferTimings};
 use super::thumb::Thumb;
 use crate::error::{Param, ParamProblem, RangeError, Result};
 use crate::ort::{self, Conv3dKernel, Engine, ViewStats};
-use crate::post::{fusion, WeightedMedian};
+use crate::post::{fusion, Scale, WeightedMedian};
 use cbem_core::contract::{sanitize, INVALID_DISP};
 use cbem_core::io::tiff::{ScanStats, Source};
 use cbem_core::plane::Plane;
@@ -161,7 +161,7 @@ pub struct SceneFacts {
 
 /// The run's settings derived from the job, the model and the scene.
 struct Setup {
-    scales: Vec<crate::post::Scale>,
+    scales: Vec<Scale>,
     model_range: (f32, f32),
     range: (f32, f32),
     shift: i64,
@@ -557,13 +557,9 @@ const MIN_GRAPH_BYTES_PER_PIXEL: u64 = 512;
 /// Refuses a tiling whose largest window (at the largest scale) cannot fit in the memory this
 /// process can get, before anything is read: a whole-scene tile of a 30000 px scene would
 /// otherwise end in an allocation abort.
-fn check_memory(plan: &Plan, scales: &[crate::post::Scale]) -> Result<()> {
+fn check_memory(plan: &Plan, scales: &[Scale]) -> Result<()> {
     let (ww, wh) = plan.max_window();
-    let s = scales
-        .iter()
-        .copied()
-        .max()
-        .unwrap_or(crate::post::Scale::ONE);
+    let s = scales.iter().copied().max().unwrap_or(Scale::ONE);
     let need = (s.size(ww) as u64)
         .saturating_mul(s.size(wh) as u64)
         .saturating_mul(MIN_GRAPH_BYTES_PER_PIXEL);

@@ -1,5 +1,5 @@
-//! The core run on views upsampled by an integer scale, its answers brought back to the input's
-//! pixels (see [`super::resample`] for why bicubic up and block means down).
+//! The core run on views upsampled by an input scale, its answers brought back to the input's
+//! pixels (see [`super::resample`] for why bicubic up and area means down).
 
 use super::resample::{downsample_to, upsample_cubic};
 use super::scale::Scale;
