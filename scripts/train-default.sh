@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Reproduces models/default: the `small` cascade trained with the paper's three-step routine on
+# Reproduces models/synthetic (the default model until stop 29, and the first link of the chain
+# that makes models/default: this, then scripts/train-real.sh, then scripts/train-mixed.sh): the `small` cascade trained with the paper's three-step routine on
 # the synthetic generator, then evaluated next to OpenCV SGBM on held-out pairs of three domains.
 #
 #   core      unsupervised, 160 city-a pairs (seed 1), preset small (2400 steps, crop 128, batch 4)

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The paper's routine on real imagery: the shipped synthetic-trained model (models/default) as
+# The paper's routine on real imagery: the shipped synthetic-trained model (models/synthetic) as
 # the pretraining, then unsupervised core training on the real unlabelled WorldView-3 (US3D) and
 # GaoFen-7 (WHU-Stereo) pairs of ../shared/data, CBEM on labelled pairs of another domain, and
 # the CBEM-masked fine-tuning on the real pairs again. docs/DESIGN.md §6.1 says why each choice.
@@ -13,9 +13,10 @@
 # kill. RAYON_NUM_THREADS sets the thread count (all cores when unset).
 #
 # REAL_PRETRAIN_STEPS=600 puts the paper's supervised pretraining first: that many supervised
-# steps from models/default on synthetic pairs full of small tall objects (docs/DESIGN.md §6.3),
+# steps from models/synthetic on synthetic pairs full of small tall objects (docs/DESIGN.md §6.3),
 # from whose weights the real-pair training starts. Unset (0), the script reproduces
-# models/real, which was trained without it; the model card compares the two.
+# models/real, which was trained without it; the model card compares the two. scripts/train-mixed.sh
+# then trains models/default from models/real.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -71,7 +72,7 @@ start=$(date +%s)
 # at full resolution and the occlusion mask from the first step (both were on at the end of the
 # synthetic run), vertical offsets of up to 1 px on top of the pairs' own parallax.
 "$CBEM" train --stages "$STAGES" "${PRE[@]}" --preset small --seed 7 \
-    --init models/default --data "$D" --format folder \
+    --init models/synthetic --data "$D" --format folder \
     --steps "${REAL_STEPS:-1200}" --epoch-steps 100 --lr 2e-4 \
     --full-res-from 0 --occlusion-from 0 --vshift 1.0 \
     --labelled "$OUT/data/labelled-b" --out "$OUT/run" --export "$OUT/model" "$@"

@@ -1,5 +1,7 @@
-//! Guards the shipped `models/tiny`: it loads in the runner, its files match the sha256 values of
-//! its model.json, and on a fresh synthetic pair it stays well below a constant-zero prediction.
+//! Guards the shipped model folders: they load in the runner, their files match the sha256 values
+//! of their model.json, `models/tiny` stays well below a constant-zero prediction on fresh
+//! synthetic pairs, and `models/default` and `models/synthetic` give their cards' EPEs on the
+//! bundled samples.
 
 use cbem_core::manifest::Manifest;
 use cbem_core::metrics::DispStats;
@@ -44,158 +46,177 @@ fn shipped_tiny_model_loads_verifies_and_beats_zero() {
     );
 }
 
-/// EPE of `models/default` on the two bundled `samples/city-c` pairs, as its model card states:
-/// the graph's output (`cbem-run eval --data samples/city-c --format us3d --scales 1
-/// --wmf-radius 0`); the post-filter with votes weighted by CBEM's score (`... --scales 1`) and
-/// with plain votes (`... --scales 1 --no-score-votes`); the runner's default, scales 1 and 1.75
-/// fused by the score-weighted post-filter (`cbem-run eval --data samples/city-c --format
-/// us3d`), 2 threads; the previous default, scales 1 and 2 (`... --scales 1,2`); and that with
-/// the seeded last stage as the upscaled pass (`... --scales 1,2 --upscaled-pass last`).
-const DEFAULT_CARD_EPE: f64 = 1.1488;
-const DEFAULT_CARD_EPE_FILTERED: f64 = 1.0088;
-const DEFAULT_CARD_EPE_FILTERED_PLAIN: f64 = 1.0452;
-const DEFAULT_CARD_EPE_FUSED: f64 = 0.9379;
-const DEFAULT_CARD_EPE_FUSED_2X: f64 = 0.9351;
-const DEFAULT_CARD_EPE_FUSED_LAST: f64 = 0.9252;
+/// A model card's EPEs on the two bundled `samples/city-c` pairs, 2 threads: the graph's output
+/// (`cbem-run eval --data samples/city-c --format us3d --scales 1 --wmf-radius 0`); the
+/// post-filter with votes weighted by CBEM's score (`... --scales 1`) and with plain votes (`...
+/// --scales 1 --no-score-votes`); the runner's default, scales 1 and 1.75 fused by the
+/// score-weighted post-filter (`cbem-run eval --data samples/city-c --format us3d`); scales 1
+/// and 2 (`... --scales 1,2`); and that with the seeded last stage as the upscaled pass (`...
+/// --scales 1,2 --upscaled-pass last`).
+struct CardEpe {
+    raw: f64,
+    filtered: f64,
+    filtered_plain: f64,
+    fused: f64,
+    fused_2x: f64,
+    fused_last: f64,
+}
+
+/// `models/default`'s card (since stop 29: trained on real and synthetic pairs).
+const DEFAULT_CARD: CardEpe = CardEpe {
+    raw: 1.2796,
+    filtered: 1.1121,
+    filtered_plain: 1.1512,
+    fused: 1.0433,
+    fused_2x: 1.0314,
+    fused_last: 1.0563,
+};
+/// `models/synthetic`'s card (the default until stop 29, trained on synthetic pairs only).
+const SYNTHETIC_CARD: CardEpe = CardEpe {
+    raw: 1.1488,
+    filtered: 1.0088,
+    filtered_plain: 1.0452,
+    fused: 0.9379,
+    fused_2x: 0.9351,
+    fused_last: 0.9252,
+};
 /// onnxruntime's kernels differ by CPU (AVX2 vs AVX-512 FMA) and thread count at the 1e-5 px
 /// level; the card rounds to 1e-3. 0.01 px absorbs both and still catches any change of weights,
 /// input normalisation or graph (those move the EPE by 0.05 px or more).
-const DEFAULT_MARGIN: f64 = 0.01;
+const CARD_MARGIN: f64 = 0.01;
 
 #[test]
 fn shipped_default_model_verifies_scores_and_matches_its_card() {
+    check_card("default", &DEFAULT_CARD);
+}
+
+#[test]
+fn shipped_synthetic_model_verifies_scores_and_matches_its_card() {
+    check_card("synthetic", &SYNTHETIC_CARD);
+}
+
+/// Loads `models/<name>`, checks its files, size and CBEM graph, and its EPEs on the samples
+/// against `card`.
+fn check_card(name: &str, card: &CardEpe) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let dir = root.join("models/default");
+    let dir = root.join("models").join(name);
     let m = Manifest::load(&dir).unwrap();
     m.verify(&dir).unwrap();
-    assert!(m.cbem.is_some(), "the default model ships its CBEM graph");
+    assert!(m.cbem.is_some(), "models/{name} ships its CBEM graph");
     let size: u64 = std::fs::read_dir(&dir)
         .unwrap()
         .map(|e| e.unwrap().metadata().unwrap().len())
         .sum();
     assert!(
         size < 25 << 20,
-        "models/default is {size} bytes (limit 25 MB)"
+        "models/{name} is {size} bytes (limit 25 MB)"
     );
     let lib = cbem_runner::ort::locate(None)
         .unwrap_or_else(|e| panic!("{e} (run scripts/setup-ort.sh first)"));
     let env = cbem_runner::ort::init(&lib).unwrap();
     let mut engine = Engine::load(&env, &dir, 2).unwrap();
     assert!(engine.has_cbem());
-    let (dmin, dmax) = (m.disparity_range.min, m.disparity_range.max);
-    let mut st = DispStats::default();
-    let mut st_f = DispStats::default();
-    let mut st_p = DispStats::default();
-    let mut st_m = DispStats::default();
-    let mut st_2 = DispStats::default();
-    let mut st_l = DispStats::default();
     let scales = cbem_runner::post::ScaleChoice::Auto.resolve(engine.has_cbem());
     assert_eq!(
         scales,
         vec![Scale::ONE, Scale::SEVEN_QUARTERS],
         "the runner's default for a model with CBEM"
     );
-    let scales_2x = [Scale::ONE, Scale::TWO];
     let pairs = cbem_core::dataset::list_pairs(
         &root.join("samples/city-c"),
         cbem_core::dataset::Format::Us3d,
     )
     .unwrap();
     assert_eq!(pairs.len(), 2);
+    let (dmin, dmax) = (m.disparity_range.min, m.disparity_range.max);
+    let mut st: [DispStats; 6] = Default::default();
     for p in &pairs {
         let s = cbem_core::dataset::load_sample(p).unwrap();
-        let (d, score) = engine.run(&s.left, &s.right).unwrap();
-        assert!(score.data.iter().all(|v| (0.0..=1.0).contains(v)));
-        let gt = s.disp.unwrap();
-        st.accumulate(&d.data, &gt.data, dmin, dmax);
-        let post = cbem_runner::post::WeightedMedian::DEFAULT;
-        let plain = cbem_runner::post::WeightedMedian {
-            score_votes: false,
-            ..post
-        };
-        let std = cbem_runner::post::median::plane_std(&s.left);
-        let p = cbem_runner::post::median::weighted_median(&d, &s.left, plain, std, 2);
-        st_p.accumulate(&p.data, &gt.data, dmin, dmax);
-        // what the runner does: the pair's CBEM score weights the votes
-        let f = cbem_runner::post::lr::filter_pair(
-            &mut engine,
-            &s.left,
-            &s.right,
-            d.clone(),
-            Some(&score),
-            None,
-            post,
-            2,
-            None,
-            None,
-        )
-        .unwrap();
-        st_f.accumulate(&f.data, &gt.data, dmin, dmax);
-        // the runner's default: both scales, fused by the score-weighted filter
-        let fuse = |engine: &mut Engine, scales: &[Scale], seeded: bool| {
-            engine.set_seeded_upscale(seeded).unwrap();
-            let m =
-                cbem_runner::post::predict(engine, &s.left, &s.right, None, scales, post, 2, None)
-                    .unwrap();
-            engine.set_seeded_upscale(false).unwrap();
-            m
-        };
-        let m = fuse(&mut engine, &scales, false);
-        assert_eq!(
-            m.fused,
-            vec![Scale::SEVEN_QUARTERS],
-            "the samples' disparities fit scale 1.75's range"
-        );
-        assert!(m.score.data.iter().all(|v| (0.0..=1.0).contains(v)));
-        st_m.accumulate(&m.disp.data, &gt.data, dmin, dmax);
-        // the previous default, 1 and 2, and that with the seeded last stage as the upscaled pass
-        let m2 = fuse(&mut engine, &scales_2x, false);
-        assert_eq!(m2.fused, vec![Scale::TWO]);
-        st_2.accumulate(&m2.disp.data, &gt.data, dmin, dmax);
-        let ml = fuse(&mut engine, &scales_2x, true);
-        assert_eq!(ml.fused, vec![Scale::TWO]);
-        assert!(ml.disp.data != m2.disp.data, "the seeded pass did not run");
-        st_l.accumulate(&ml.disp.data, &gt.data, dmin, dmax);
+        let gt = s.disp.clone().unwrap();
+        for (k, d) in sample_answers(&mut engine, &s).iter().enumerate() {
+            st[k].accumulate(&d.data, &gt.data, dmin, dmax);
+        }
     }
+    let [raw, filtered, plain, fused, fused_2x, last] = st.map(|s| s.epe());
     eprintln!(
-        "shipped default on samples/city-c: EPE {:.4}, post-filtered {:.4} (plain votes {:.4}), \
-         scales 1 and 1.75 fused {:.4}, 1 and 2 {:.4} (seeded last-stage 2x pass {:.4})",
-        st.epe(),
-        st_f.epe(),
-        st_p.epe(),
-        st_m.epe(),
-        st_2.epe(),
-        st_l.epe()
+        "shipped {name} on samples/city-c: EPE {raw:.4}, post-filtered {filtered:.4} (plain \
+         votes {plain:.4}), scales 1 and 1.75 fused {fused:.4}, 1 and 2 {fused_2x:.4} (seeded \
+         last-stage 2x pass {last:.4})"
     );
-    for (what, got, card) in [
-        (
-            "EPE with scales 1 and 1.75 fused",
-            st_m.epe(),
-            DEFAULT_CARD_EPE_FUSED,
-        ),
-        (
-            "EPE with scales 1 and 2 fused",
-            st_2.epe(),
-            DEFAULT_CARD_EPE_FUSED_2X,
-        ),
+    for (what, got, want) in [
+        ("EPE with scales 1 and 1.75 fused", fused, card.fused),
+        ("EPE with scales 1 and 2 fused", fused_2x, card.fused_2x),
         (
             "EPE with scales 1 and 2 fused, seeded 2x pass",
-            st_l.epe(),
-            DEFAULT_CARD_EPE_FUSED_LAST,
+            last,
+            card.fused_last,
         ),
         (
             "post-filtered EPE with plain votes",
-            st_p.epe(),
-            DEFAULT_CARD_EPE_FILTERED_PLAIN,
+            plain,
+            card.filtered_plain,
         ),
-        ("post-filtered EPE", st_f.epe(), DEFAULT_CARD_EPE_FILTERED),
-        ("EPE", st.epe(), DEFAULT_CARD_EPE),
+        ("post-filtered EPE", filtered, card.filtered),
+        ("EPE", raw, card.raw),
     ] {
         assert!(
-            (got - card).abs() <= DEFAULT_MARGIN,
-            "{what} {got:.4} vs the model card's {card}"
+            (got - want).abs() <= CARD_MARGIN,
+            "models/{name}: {what} {got:.4} vs the model card's {want}"
         );
     }
+}
+
+/// One sample pair's answers, in [`CardEpe`]'s order: the graph's output, the post-filter with
+/// score-weighted and with plain votes, scales 1 + 1.75 fused, 1 + 2 fused, and 1 + 2 with the
+/// seeded last-stage pass.
+fn sample_answers(
+    engine: &mut Engine,
+    s: &cbem_core::dataset::StereoSample,
+) -> Vec<cbem_core::plane::Plane> {
+    let (d, score) = engine.run(&s.left, &s.right).unwrap();
+    assert!(score.data.iter().all(|v| (0.0..=1.0).contains(v)));
+    let post = cbem_runner::post::WeightedMedian::DEFAULT;
+    let plain = cbem_runner::post::WeightedMedian {
+        score_votes: false,
+        ..post
+    };
+    let std = cbem_runner::post::median::plane_std(&s.left);
+    let p = cbem_runner::post::median::weighted_median(&d, &s.left, plain, std, 2);
+    // what the runner does: the pair's CBEM score weights the votes
+    let f = cbem_runner::post::lr::filter_pair(
+        engine,
+        &s.left,
+        &s.right,
+        d.clone(),
+        Some(&score),
+        None,
+        post,
+        2,
+        None,
+        None,
+    )
+    .unwrap();
+    let mut fuse = |scales: &[Scale], seeded: bool| {
+        engine.set_seeded_upscale(seeded).unwrap();
+        let m = cbem_runner::post::predict(engine, &s.left, &s.right, None, scales, post, 2, None)
+            .unwrap();
+        engine.set_seeded_upscale(false).unwrap();
+        assert!(m.score.data.iter().all(|v| (0.0..=1.0).contains(v)));
+        m
+    };
+    // the runner's default: both scales, fused by the score-weighted filter
+    let m = fuse(&[Scale::ONE, Scale::SEVEN_QUARTERS], false);
+    assert_eq!(
+        m.fused,
+        vec![Scale::SEVEN_QUARTERS],
+        "the samples' disparities fit scale 1.75's range"
+    );
+    let m2 = fuse(&[Scale::ONE, Scale::TWO], false);
+    assert_eq!(m2.fused, vec![Scale::TWO]);
+    let ml = fuse(&[Scale::ONE, Scale::TWO], true);
+    assert_eq!(ml.fused, vec![Scale::TWO]);
+    assert!(ml.disp.data != m2.disp.data, "the seeded pass did not run");
+    vec![d, f, p, m.disp, m2.disp, ml.disp]
 }
 
 /// Every shipped folder's `core.onnx` is exactly what this build emits from the folder's own
@@ -203,7 +224,7 @@ fn shipped_default_model_verifies_scores_and_matches_its_card() {
 /// shipped graphs being re-emitted (and parity-tested) with it.
 #[test]
 fn shipped_core_graphs_are_this_builds_emission() {
-    for name in ["tiny", "default", "real"] {
+    for name in ["tiny", "default", "synthetic", "real"] {
         let src = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../models")
             .join(name);

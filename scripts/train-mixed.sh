@@ -1,0 +1,95 @@
+#!/usr/bin/env bash
+# Reproduces models/default (since stop 29): models/real's core trained further, without ground
+# truth, on the real WorldView-3 / GaoFen-7 training pairs of ../shared/data mixed one to one with
+# synthetic city-a pairs (so that it keeps what the synthetic run taught it), then a CBEM with the
+# left-right input trained on labelled pairs rendered from the real training views with exact
+# ground truth (cbem render) and on synthetic city-b pairs. docs/DESIGN.md §6.1 says why.
+#
+#   REAL_DATA=../shared/data bash scripts/train-mixed.sh     # outputs in runs/mixed/
+#
+# The imagery is never copied into the repository: runs/ is ignored and the data folders below
+# hold symbolic links. Held out from training, by names that sort last (the trainer holds out the
+# last tenth of the sorted pairs, rounded up: 4 of 39): the three real pairs models/real held out
+# and one synthetic pair. Every step resumes where it stopped: run the script again after a kill.
+# RAYON_NUM_THREADS sets the thread count (all cores when unset). INIT (default models/real) is
+# the core it starts from; models/real itself comes from scripts/train-real.sh.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+SRC="$(cd "${REAL_DATA:-../shared/data}" && pwd)"
+OUT="${MIXED_OUT:-runs/mixed}"
+INIT="${INIT:-models/real}"
+US3D="$SRC/us3d-unlabelled"
+WHU="$SRC/whu-gf7-unlabelled"
+for d in "$US3D" "$WHU/left" "$WHU/right"; do
+    [ -d "$d" ] || { echo "train-mixed: missing data folder $d" >&2; exit 2; }
+done
+bash scripts/setup-ort.sh
+cargo build --release --locked -p cbem -p cbem-runner
+CBEM=target/release/cbem
+
+# real pairs (REAL) and the training mix (MIX): the same links as scripts/train-real.sh
+HELD=" JAX_068_022_009 OMA212_039_037 KM_251 "
+REAL="$OUT/data/real"
+MIX="$OUT/data/mix"
+mkdir -p "$REAL/left" "$REAL/right" "$MIX/left" "$MIX/right"
+link() { # name left right
+    local n="$1" d
+    case "$HELD" in *" ${n#*-} "*) n="zval-$n" ;; esac
+    for d in "$REAL" "$MIX"; do
+        ln -sfn "$2" "$d/left/$n.tif"
+        ln -sfn "$3" "$d/right/$n.tif"
+    done
+}
+for l in "$US3D"/*_LEFT_RGB.tif; do
+    b="$(basename "$l" _LEFT_RGB.tif)"
+    link "wv3-$b" "$l" "$US3D/${b}_RIGHT_RGB.tif"
+done
+for l in "$WHU"/left/*_left_*.tiff; do
+    f="$(basename "$l" .tiff)"
+    b="${f/_left_/_}"
+    link "gf7-$b" "$l" "$WHU/right/${f/_left_/_right_}.tiff"
+done
+SYN="$OUT/data/syn-a"
+# the last pair of a set marks it written (names carry the seed)
+[ -f "$SYN/SYN_1_017_LEFT_DSP.tif" ] || "$CBEM" synth --out "$SYN" --pairs 18 --size 256 --seed 1 --domain city-a
+for l in "$SYN"/SYN_1_*_LEFT_RGB.tif; do
+    b="$(basename "$l" _LEFT_RGB.tif)"
+    n="syn-${b#SYN_}"
+    [ "$b" = SYN_1_017 ] && n="yval-syn-1_017" # sorts just before the real held-out pairs
+    ln -sfn "$(realpath "$l")" "$MIX/left/$n.tif"
+    ln -sfn "$(realpath "$SYN/${b}_RIGHT_RGB.tif")" "$MIX/right/$n.tif"
+done
+
+# CBEM's labelled pairs: 3 rendered crops per real training view, 24 synthetic city-b pairs
+REN="$OUT/data/rendered"
+[ -f "$REN/render.json" ] || "$CBEM" render --data "$REAL" --format folder --per-view 3 --crop 256 --seed 23 --out "$REN"
+LABB="$OUT/data/labelled-b"
+[ -f "$LABB/SYN_2001_023_LEFT_DSP.tif" ] || "$CBEM" synth --out "$LABB" --pairs 24 --size 256 --seed 2001 --domain city-b
+LAB="$OUT/data/labelled"
+mkdir -p "$LAB"
+for f in "$REN"/REN_*.tif "$LABB"/SYN_*.tif; do
+    case "$(basename "$f")" in REN_zval-*) continue ;; esac # never the held-out views
+    ln -sfn "$(realpath "$f")" "$LAB/$(basename "$f")"
+done
+
+start=$(date +%s)
+resume() { [ -f "$1/config.json" ] && echo --resume || true; }
+if [ ! -f "$OUT/run/model.safetensors" ]; then
+    # shellcheck disable=SC2046
+    "$CBEM" train --preset small --seed 13 --init "$INIT" --data "$MIX" --format folder \
+        --steps 600 --epoch-steps 100 --lr 2e-4 --full-res-from 0 --occlusion-from 0 \
+        --vshift 1.0 --out "$OUT/run" $(resume "$OUT/run")
+fi
+[ -f "$OUT/model-core/core.onnx" ] || "$CBEM" export --run "$OUT/run" --out "$OUT/model-core"
+if [ ! -f "$OUT/cbem/cbem.safetensors" ]; then
+    # shellcheck disable=SC2046
+    "$CBEM" train-cbem --core "$OUT/model-core" --labelled "$LAB" --format us3d --preset small \
+        --lr-input --out "$OUT/cbem" $(resume "$OUT/cbem")
+fi
+rm -rf "$OUT/model.tmp"
+cp -r "$OUT/model-core" "$OUT/model.tmp"
+"$CBEM" export-cbem --run "$OUT/cbem" --core-model "$OUT/model.tmp"
+rm -rf "$OUT/model"
+mv "$OUT/model.tmp" "$OUT/model"
+echo "train-mixed: $(( $(date +%s) - start ))s this session; model in $OUT/model"
