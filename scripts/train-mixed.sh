@@ -19,37 +19,15 @@ cd "$ROOT"
 SRC="$(cd "${REAL_DATA:-../shared/data}" && pwd)"
 OUT="${MIXED_OUT:-runs/mixed}"
 INIT="${INIT:-models/real}"
-US3D="$SRC/us3d-unlabelled"
-WHU="$SRC/whu-gf7-unlabelled"
-for d in "$US3D" "$WHU/left" "$WHU/right"; do
-    [ -d "$d" ] || { echo "train-mixed: missing data folder $d" >&2; exit 2; }
-done
-bash scripts/setup-ort.sh
-cargo build --release --locked -p cbem -p cbem-runner
+# shellcheck source=lib/real-pairs.sh
+source scripts/lib/real-pairs.sh
+prepare_real_training "$SRC"
 CBEM=target/release/cbem
 
-# real pairs (REAL) and the training mix (MIX): the same links as scripts/train-real.sh
-HELD=" JAX_068_022_009 OMA212_039_037 KM_251 "
+# the real pairs (REAL) and the training mix (MIX): the real ones linked into both
 REAL="$OUT/data/real"
 MIX="$OUT/data/mix"
-mkdir -p "$REAL/left" "$REAL/right" "$MIX/left" "$MIX/right"
-link() { # name left right
-    local n="$1" d
-    case "$HELD" in *" ${n#*-} "*) n="zval-$n" ;; esac
-    for d in "$REAL" "$MIX"; do
-        ln -sfn "$2" "$d/left/$n.tif"
-        ln -sfn "$3" "$d/right/$n.tif"
-    done
-}
-for l in "$US3D"/*_LEFT_RGB.tif; do
-    b="$(basename "$l" _LEFT_RGB.tif)"
-    link "wv3-$b" "$l" "$US3D/${b}_RIGHT_RGB.tif"
-done
-for l in "$WHU"/left/*_left_*.tiff; do
-    f="$(basename "$l" .tiff)"
-    b="${f/_left_/_}"
-    link "gf7-$b" "$l" "$WHU/right/${f/_left_/_right_}.tiff"
-done
+link_real_pairs "$SRC" "$REAL" "$MIX"
 SYN="$OUT/data/syn-a"
 # the last pair of a set marks it written (names carry the seed)
 [ -f "$SYN/SYN_1_017_LEFT_DSP.tif" ] || "$CBEM" synth --out "$SYN" --pairs 18 --size 256 --seed 1 --domain city-a

@@ -22,34 +22,13 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 SRC="$(cd "${REAL_DATA:-../shared/data}" && pwd)"
 OUT="${REAL_OUT:-runs/real}"
-US3D="$SRC/us3d-unlabelled"
-WHU="$SRC/whu-gf7-unlabelled"
-for d in "$US3D" "$WHU/left" "$WHU/right"; do
-    [ -d "$d" ] || { echo "train-real: missing data folder $d" >&2; exit 2; }
-done
-bash scripts/setup-ort.sh
-cargo build --release --locked -p cbem -p cbem-runner
+# shellcheck source=lib/real-pairs.sh
+source scripts/lib/real-pairs.sh
+prepare_real_training "$SRC"
 CBEM=target/release/cbem
 
-# held-out pairs: sorted last by a "zval-" prefix
-HELD=" JAX_068_022_009 OMA212_039_037 KM_251 "
 D="$OUT/data/real"
-mkdir -p "$D/left" "$D/right"
-link() { # name left right
-    local n="$1"
-    case "$HELD" in *" ${n#*-} "*) n="zval-$n" ;; esac
-    ln -sfn "$2" "$D/left/$n.tif"
-    ln -sfn "$3" "$D/right/$n.tif"
-}
-for l in "$US3D"/*_LEFT_RGB.tif; do
-    b="$(basename "$l" _LEFT_RGB.tif)"
-    link "wv3-$b" "$l" "$US3D/${b}_RIGHT_RGB.tif"
-done
-for l in "$WHU"/left/*_left_*.tiff; do
-    f="$(basename "$l" .tiff)"
-    b="${f/_left_/_}"
-    link "gf7-$b" "$l" "$WHU/right/${f/_left_/_right_}.tiff"
-done
+link_real_pairs "$SRC" "$D"
 if [ ! -f "$OUT/data/labelled-b/synth.json" ]; then
     "$CBEM" synth --out "$OUT/data/labelled-b" --pairs 24 --size 256 --seed 2001 --domain city-b
 fi
