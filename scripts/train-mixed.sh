@@ -65,6 +65,8 @@ if [ ! -f "$OUT/cbem/cbem.safetensors" ]; then
     "$CBEM" train-cbem --core "$OUT/model-core" --labelled "$LAB" --format us3d --preset small \
         --lr-input --out "$OUT/cbem" $(resume "$OUT/cbem")
 fi
+# the model folder is assembled beside its place and moved in whole; a failed run leaves no part
+trap 'rm -rf "$OUT/model.tmp"' EXIT
 rm -rf "$OUT/model.tmp"
 cp -r "$OUT/model-core" "$OUT/model.tmp"
 "$CBEM" export-cbem --run "$OUT/cbem" --core-model "$OUT/model.tmp"
