@@ -108,6 +108,30 @@ fn unknown_preset_and_bad_refinement_width_are_refused() {
 }
 
 #[test]
+fn a_supervised_term_without_labels_or_with_a_bad_weight_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, run) = (tmp.path().join("data"), tmp.path().join("run"));
+    synth(&data);
+    assert_fails(
+        &train_tiny(&data, &run, "2", &["--w-gt=-1"]),
+        "expected a weight >= 0",
+    );
+    assert_fails(&train_tiny(&data, &run, "2", &["--w-gt", "inf"]), "--w-gt");
+    // the synthetic pairs' labels removed: nothing for the term to learn from
+    for f in std::fs::read_dir(&data).unwrap() {
+        let f = f.unwrap().path();
+        if f.to_string_lossy().ends_with("_LEFT_DSP.tif") {
+            std::fs::remove_file(f).unwrap();
+        }
+    }
+    assert_fails(
+        &train_tiny(&data, &run, "2", &["--w-gt", "0.5"]),
+        "no training pair has ground truth",
+    );
+    assert!(!run.exists());
+}
+
+#[test]
 fn truncated_image_fails_before_training_and_leaves_no_run() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");

@@ -68,6 +68,24 @@ pub fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step as u64)
 }
 
+/// Which crops of a batch bring their ground truth.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum GroundTruth {
+    /// None: the views alone.
+    Skip,
+    /// Every pair must have it (supervised training); a pair without it is an error.
+    Required {
+        /// Values outside [-dmax, dmax) are masked out.
+        dmax: f32,
+    },
+    /// The pairs that have it bring it; the others get an all-invalid mask (the supervised term
+    /// of a mixed labelled and unlabelled folder).
+    WhereKnown {
+        /// Values outside [-dmax, dmax) are masked out.
+        dmax: f32,
+    },
+}
+
 /// A batch of augmented random crops for one step.
 pub fn make_batch(
     data: &TrainData,
@@ -75,20 +93,20 @@ pub fn make_batch(
     step: usize,
     dev: &Device,
 ) -> Result<(Tensor, Tensor)> {
-    let (l, r, _) = make_batch_gt(data, cfg, step, dev, None)?;
+    let (l, r, _) = make_batch_gt(data, cfg, step, dev, GroundTruth::Skip)?;
     Ok((l, r))
 }
 
-/// [`make_batch`] plus, with `dmax`, the crops' ground truth and its validity mask (finite, not
-/// -999, inside [-dmax, dmax)) as [B, 1, H, W] tensors; a pair without ground truth is an error
-/// then. The crops and augmentation are the same either way.
+/// [`make_batch`] plus, unless `gt` is [`GroundTruth::Skip`], the crops' ground truth and its
+/// validity mask (finite, not -999, inside [-dmax, dmax)) as [B, 1, H, W] tensors. The crops and
+/// augmentation are the same whatever `gt` asks.
 #[allow(clippy::type_complexity)]
 pub fn make_batch_gt(
     data: &TrainData,
     cfg: &TrainConfig,
     step: usize,
     dev: &Device,
-    dmax: Option<f32>,
+    gt: GroundTruth,
 ) -> Result<(Tensor, Tensor, Option<(Tensor, Tensor)>)> {
     let mut rng = step_rng(cfg.seed, step);
     let aug = PhotometricAug::default();
@@ -104,22 +122,25 @@ pub fn make_batch_gt(
             // drawn only when asked, so that runs without it keep their random stream
             vertical_shift(&mut s.right, draw_vshift(cfg.vshift, &mut rng));
         }
+        let (dmax, known) = match gt {
+            GroundTruth::Skip => (None, None),
+            GroundTruth::Required { dmax } => (
+                Some(dmax),
+                Some(s.disp.as_ref().ok_or_else(|| Error::NoGroundTruth {
+                    pair: s.name.clone(),
+                })?),
+            ),
+            GroundTruth::WhereKnown { dmax } => (Some(dmax), s.disp.as_ref()),
+        };
         if let Some(dmax) = dmax {
-            let gt = s.disp.as_ref().ok_or_else(|| Error::NoGroundTruth {
-                pair: s.name.clone(),
-            })?;
-            for &g in &gt.data {
-                let ok = cbem_core::metrics::gt_valid(g, -dmax, dmax);
-                gts.push(if ok { g } else { 0.0 });
-                valid.push(if ok { 1f32 } else { 0.0 });
-            }
+            push_gt(known, s.left.data.len(), dmax, &mut gts, &mut valid);
         }
         lefts.push(s.left);
         rights.push(s.right);
     }
     let l = planes_to_tensor(&lefts.iter().collect::<Vec<_>>(), dev)?;
     let r = planes_to_tensor(&rights.iter().collect::<Vec<_>>(), dev)?;
-    let gt = if dmax.is_some() {
+    let gt = if gt != GroundTruth::Skip {
         let shape = l.shape().clone();
         Some((
             Tensor::from_vec(gts, &shape, dev)?,
@@ -129,4 +150,18 @@ pub fn make_batch_gt(
         None
     };
     Ok((l, r, gt))
+}
+
+/// Appends one crop's ground truth and validity (0 everywhere without ground truth).
+fn push_gt(known: Option<&Plane>, n: usize, dmax: f32, gts: &mut Vec<f32>, valid: &mut Vec<f32>) {
+    let Some(plane) = known else {
+        gts.extend(std::iter::repeat_n(0.0, n));
+        valid.extend(std::iter::repeat_n(0.0, n));
+        return;
+    };
+    for &g in &plane.data {
+        let ok = cbem_core::metrics::gt_valid(g, -dmax, dmax);
+        gts.push(if ok { g } else { 0.0 });
+        valid.push(if ok { 1f32 } else { 0.0 });
+    }
 }

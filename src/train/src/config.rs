@@ -37,6 +37,13 @@ pub struct TrainConfig {
     /// robustness to the residual vertical parallax of real pairs (docs/DESIGN.md §4.1).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub vshift: f32,
+    /// Weight of a supervised term (smooth L1 of every stage against the ground truth) added to
+    /// the unsupervised loss on the crops whose pair carries ground truth; 0 is off. Mixing real
+    /// unlabelled pairs with labelled synthetic ones this way keeps what supervision teaches
+    /// (small tall objects) while the real pairs teach their textures (docs/DESIGN.md §6.1). The
+    /// core's training only: the CBEM-masked fine-tuning keeps its own loss.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub w_gt: f32,
 }
 
 fn is_zero(v: &f32) -> bool {
@@ -60,6 +67,7 @@ impl TrainConfig {
             supervised: false,
             init_from: None,
             vshift: 0.0,
+            w_gt: 0.0,
         };
         // Crop 128 x batch 4 measured 1.94 s per step of the small cascade on 2 cores (`cbem
         // bench --presets small`), so its 2400 steps take ~80 min: a useful model in one sitting.

@@ -78,6 +78,11 @@ pub struct TrainArgs {
     /// about 2.5 px of vertical parallax).
     #[arg(long)]
     vshift: Option<f32>,
+    /// Add this weight times a supervised term (smooth L1 against the ground truth) on the
+    /// crops whose pair has ground truth: unlabelled real pairs trained together with labelled
+    /// synthetic ones in one folder.
+    #[arg(long, value_parser = parse_weight)]
+    w_gt: Option<f32>,
     /// Run the paper's routine instead of the core alone: any in-order subset of
     /// pretrain,core,cbem,finetune. --out is then the routine's folder (pretrain/, core/, cbem/,
     /// finetune/ inside); each step resumes where it stopped and finished steps are skipped.
@@ -195,6 +200,17 @@ fn override_schedule(tc: &mut TrainConfig, a: &TrainArgs) {
     if let Some(v) = a.vshift {
         tc.vshift = v.max(0.0);
     }
+    if let Some(v) = a.w_gt {
+        tc.w_gt = v;
+    }
+}
+
+/// A loss weight: finite and not negative.
+fn parse_weight(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!("expected a weight >= 0, got {s:?}")),
+    }
 }
 
 /// This process's command line and thread count, for a run's provenance.
@@ -235,6 +251,8 @@ fn pretrain_config(a: &TrainArgs, rc: &RunConfig) -> Option<RunConfig> {
     pre.data = data;
     pre.format = a.pretrain_format.name();
     pre.train.supervised = true;
+    // the pretraining is supervised on every pair already
+    pre.train.w_gt = 0.0;
     if let Some(n) = a.pretrain_steps {
         pre.train.steps = n;
     }

@@ -2,7 +2,7 @@
 //! pretraining, supervised), on random crops with a warm-up + cosine schedule, validated and
 //! checkpointed every epoch.
 
-use crate::batch::{make_batch, make_batch_gt, TrainData};
+use crate::batch::{make_batch_gt, GroundTruth, TrainData};
 use crate::core_training::loss::forward_loss;
 use crate::core_training::run::{build_model, load_init, RunConfig};
 use crate::core_training::validate::validate;
@@ -77,6 +77,20 @@ fn check(rc: &RunConfig, data: &TrainData) -> Result<()> {
             ),
         });
     }
+    if tc.w_gt > 0.0 {
+        if tc.supervised {
+            return Err(Error::Schedule {
+                reason: "a supervised term weight applies to the unsupervised loss only".into(),
+            });
+        }
+        if data.train.iter().all(|s| s.disp.is_none()) {
+            return Err(Error::Data {
+                path: rc.data.clone(),
+                reason: "a supervised term was asked for, but no training pair has ground truth"
+                    .into(),
+            });
+        }
+    }
     Ok(())
 }
 
@@ -127,9 +141,15 @@ impl Task for CoreTask<'_> {
     fn step(&mut self, step: usize) -> Result<StepLoss> {
         let tc = &self.rc.train;
         let lr = tc.lr_at(step);
+        let dmax = self.rc.model.dmax;
         if tc.supervised {
-            let (l, r, gt) =
-                make_batch_gt(self.data, tc, step, &self.dev, Some(self.rc.model.dmax))?;
+            let (l, r, gt) = make_batch_gt(
+                self.data,
+                tc,
+                step,
+                &self.dev,
+                GroundTruth::Required { dmax },
+            )?;
             let (gt, valid) = gt.expect("requested");
             let out = self.model.forward(&l, &r)?;
             let total = loss::supervised(&out.stages, &gt, &valid, &tc.loss)?;
@@ -144,14 +164,27 @@ impl Task for CoreTask<'_> {
                 fields,
             });
         }
-        let (l, r) = make_batch(self.data, tc, step, &self.dev)?;
-        let (_, parts) = forward_loss(self.model, &l, &r, &tc.loss.at_step(step))?;
-        let fields = serde_json::json!({
+        let want = if tc.w_gt > 0.0 {
+            GroundTruth::WhereKnown { dmax }
+        } else {
+            GroundTruth::Skip
+        };
+        let (l, r, gt) = make_batch_gt(self.data, tc, step, &self.dev, want)?;
+        let (out, parts) = forward_loss(self.model, &l, &r, &tc.loss.at_step(step))?;
+        let mut fields = serde_json::json!({
             "appearance": parts.appearance, "smoothness": parts.smoothness,
             "census": parts.census, "kept": parts.kept,
         });
+        let mut total = parts.total;
+        if let Some((gt, valid)) = gt {
+            // a batch without labelled crops gives 0 here (the masked mean of nothing)
+            let sup = loss::supervised(&out.stages, &gt, &valid, &tc.loss)?;
+            fields["supervised"] = sup.to_scalar::<f32>()?.into();
+            fields["labelled"] = loss::mask_fraction(&valid)?.into();
+            total = (total + (sup * f64::from(tc.w_gt))?)?;
+        }
         Ok(StepLoss {
-            loss: parts.total,
+            loss: total,
             lr,
             fields,
         })
