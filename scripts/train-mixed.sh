@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Reproduces models/default (since stop 29): models/real's core trained further, without ground
-# truth, on the real WorldView-3 / GaoFen-7 training pairs of ../shared/data mixed one to one with
-# synthetic city-a pairs (so that it keeps what the synthetic run taught it), then a CBEM with the
-# left-right input trained on labelled pairs rendered from the real training views with exact
-# ground truth (cbem render) and on synthetic city-b pairs. docs/DESIGN.md §6.1 says why.
+# Reproduces models/default (since stop 31): models/real's core trained further on the real
+# WorldView-3 / GaoFen-7 training pairs of ../shared/data, without ground truth, mixed one to one
+# with crown-rich synthetic city-a pairs whose ground truth is kept (--w-gt 0.05: a small
+# supervised term on those crops only, so that small tall objects are not smoothed away), then a
+# CBEM with the left-right input trained on labelled pairs rendered from the real training views
+# with exact ground truth (cbem render) and on synthetic city-b pairs. docs/DESIGN.md §6.1 says why.
 #
 #   REAL_DATA=../shared/data bash scripts/train-mixed.sh     # outputs in runs/mixed/
 #
@@ -28,15 +29,18 @@ CBEM=target/release/cbem
 REAL="$OUT/data/real"
 MIX="$OUT/data/mix"
 link_real_pairs "$SRC" "$REAL" "$MIX"
-SYN="$OUT/data/syn-a"
-# the last pair of a set marks it written (names carry the seed)
-[ -f "$SYN/SYN_1_017_LEFT_DSP.tif" ] || "$CBEM" synth --out "$SYN" --pairs 18 --size 256 --seed 1 --domain city-a
-for l in "$SYN"/SYN_1_*_LEFT_RGB.tif; do
+SYN="$OUT/data/syn-crowns"
+# the last pair of a set marks it written (names carry the seed); tall, dense tree crowns
+[ -f "$SYN/SYN_6001_017_LEFT_DSP.tif" ] || "$CBEM" synth --out "$SYN" --pairs 18 --size 256 \
+    --seed 6001 --domain city-a --tree-height 6,25 --tree-density 0.18
+mkdir -p "$MIX/disp"
+for l in "$SYN"/SYN_6001_*_LEFT_RGB.tif; do
     b="$(basename "$l" _LEFT_RGB.tif)"
     n="syn-${b#SYN_}"
-    [ "$b" = SYN_1_017 ] && n="yval-syn-1_017" # sorts just before the real held-out pairs
+    [ "$b" = SYN_6001_017 ] && n="yval-syn-6001_017" # sorts just before the real held-out pairs
     ln -sfn "$(realpath "$l")" "$MIX/left/$n.tif"
     ln -sfn "$(realpath "$SYN/${b}_RIGHT_RGB.tif")" "$MIX/right/$n.tif"
+    ln -sfn "$(realpath "$SYN/${b}_LEFT_DSP.tif")" "$MIX/disp/$n.tif" # only these pairs have it
 done
 
 # CBEM's labelled pairs: 3 rendered crops per real training view, 24 synthetic city-b pairs
@@ -57,7 +61,7 @@ if [ ! -f "$OUT/run/model.safetensors" ]; then
     # shellcheck disable=SC2046
     "$CBEM" train --preset small --seed 13 --init "$INIT" --data "$MIX" --format folder \
         --steps 600 --epoch-steps 100 --lr 2e-4 --full-res-from 0 --occlusion-from 0 \
-        --vshift 1.0 --out "$OUT/run" $(resume "$OUT/run")
+        --vshift 1.0 --w-gt 0.05 --out "$OUT/run" $(resume "$OUT/run")
 fi
 [ -f "$OUT/model-core/core.onnx" ] || "$CBEM" export --run "$OUT/run" --out "$OUT/model-core"
 if [ ! -f "$OUT/cbem/cbem.safetensors" ]; then

@@ -62,14 +62,15 @@ struct CardEpe {
     fused_last: f64,
 }
 
-/// `models/default`'s card (since stop 29: trained on real and synthetic pairs).
+/// `models/default`'s card (since stop 31: trained on real pairs and on labelled synthetic
+/// pairs full of tall crowns).
 const DEFAULT_CARD: CardEpe = CardEpe {
-    raw: 1.2796,
-    filtered: 1.1121,
-    filtered_plain: 1.1512,
-    fused: 1.0433,
-    fused_2x: 1.0314,
-    fused_last: 1.0563,
+    raw: 1.1199,
+    filtered: 0.9963,
+    filtered_plain: 1.0153,
+    fused: 0.9020,
+    fused_2x: 0.9181,
+    fused_last: 0.9262,
 };
 /// `models/synthetic`'s card (the default until stop 29, trained on synthetic pairs only).
 const SYNTHETIC_CARD: CardEpe = CardEpe {
