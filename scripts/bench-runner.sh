@@ -7,6 +7,9 @@
 # column says which one each row ran: the default, auto, picks by instruction set), then the core graph
 # alone on one whole 1024 px window, each the median of REPS runs (default 3) made side by side in
 # this one invocation. Each configuration runs in its own process, so that its peak RSS is its own.
+# The last column is the core graph's share of the inference time and the pixels it computed per
+# scene pixel (tile margins, the mirrored run of a left-right CBEM, upscaled passes), from the
+# report's breakdown (absent for an old binary without it).
 #   CBEM_BENCH_SIZE=8192 for the memory-flatness check; MODEL=<folder> for another model;
 #   CBEM_BENCH_OLD=<cbem-run binary> adds that build's rows next to this one's.
 # With the PyTorch peer installed (scripts/setup-peers.sh --torch) it then prints, in the same run:
@@ -40,10 +43,14 @@ row() { # label binary scene extra-args...
         secs+=("$(python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); print(r["timings"]["infer_ms"] / 1e3 / (r["width"] * r["height"] / 1e6))' "$T/r.json")")
         rss+=("$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["peak_rss_mib"])' "$T/r.json")")
         kernel="$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1])).get("conv3d", "-"))' "$T/r.json")"
+        # the last run's breakdown: the core graph's share of the time and pixels per scene pixel
+        core="$(python3 -c 'import json,sys
+r = json.load(open(sys.argv[1])); g = r.get("graphs")
+print("%.0f %% / %.2fx" % (100 * g["core"]["ms"] / r["timings"]["infer_ms"], g["core"]["mpx"] / (r["width"] * r["height"] / 1e6)) if g else "-")' "$T/r.json")"
     done
-    printf '%-44s %10s %12s %12s\n' "$label" "$(median "${secs[@]}")" "$(median "${rss[@]}")" "$kernel"
+    printf '%-44s %10s %12s %12s %16s\n' "$label" "$(median "${secs[@]}")" "$(median "${rss[@]}")" "$kernel" "$core"
 }
-printf '%-44s %10s %12s %12s\n' "configuration (${SIZE}x${SIZE}, $REPS runs)" "s/Mpx" "peak MiB" "conv3d"
+printf '%-44s %10s %12s %12s %16s\n' "configuration (${SIZE}x${SIZE}, $REPS runs)" "s/Mpx" "peak MiB" "conv3d" "core time / px"
 for bin in "${RUNS[@]}"; do
     tag=""; [ "$bin" != "${RUNS[0]}" ] && tag=" [old]"
     row "default$tag" "$bin" "$T/scene"

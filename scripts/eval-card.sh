@@ -8,6 +8,9 @@
 #   bash scripts/eval-card.sh models/default runs/card/default
 #
 # REAL_DATA (default ../shared/data) is the real imagery; it is only linked, never copied.
+# CARD_ARGS (default empty) are extra runner flags for the evaluations at the runner's default
+# settings (not the --scales 1 ones nor the left-right consistency): CARD_ARGS="--scales 1,1.5"
+# measures another fusion scale on the same sets.
 # The runner uses all cores unless RAYON_NUM_THREADS / --threads say otherwise: compare models
 # measured under the same setting.
 set -euo pipefail
@@ -41,16 +44,20 @@ mkdir -p "$OUT"
 ev() { # name data format extra-args...
     "$RUN" --json eval --model "$MODEL" --data "$1" --format "$2" "${@:4}" > "$OUT/$3.json"
 }
+read -r -a card_args <<< "${CARD_ARGS:-}"
+evd() { # ev at the default settings, with CARD_ARGS
+    ev "$@" ${card_args[@]+"${card_args[@]}"}
+}
 for d in a b c; do
-    ev "$SETS/test-$d" us3d "city-$d" --lr-baseline --report "$OUT/city-$d.report.json"
+    evd "$SETS/test-$d" us3d "city-$d" --lr-baseline --report "$OUT/city-$d.report.json"
     ev "$SETS/test-$d" us3d "city-$d-s1" --scales 1
 done
-ev "$SETS/rendered" us3d rendered --lr-baseline --report "$OUT/rendered.report.json"
+evd "$SETS/rendered" us3d rendered --lr-baseline --report "$OUT/rendered.report.json"
 ev "$SETS/rendered" us3d rendered-s1 --scales 1
-ev "$SETS/tall" us3d tall
+evd "$SETS/tall" us3d tall
 ev "$SETS/tall" us3d tall-s1 --scales 1
-ev samples/city-c us3d samples
-ev samples/middlebury-motorcycle-half folder middlebury
+evd samples/city-c us3d samples
+evd samples/middlebury-motorcycle-half folder middlebury
 ev samples/middlebury-motorcycle-half folder middlebury-s1 --scales 1
 
 # left-right consistency of the held-out real pairs, at the base scale
@@ -108,7 +115,8 @@ for p in sorted(glob.glob(f"{out}/lr-*.json")):
 mean = sum(lr.values()) / len(lr)
 row("held-out real pairs", "LR consistency (" + " / ".join(lr) + "), mean", [lr, mean],
     " / ".join(f"{v:.3f}" for v in lr.values()) + f", mean {mean:.3f}")
-md = f"model: {model}\n\n| set | figure | value |\n|---|---|---|\n" + "\n".join(rows) + "\n"
+extra = os.environ.get("CARD_ARGS", "").strip()
+md = f"model: {model}" + (f" (default-settings rows with {extra})" if extra else "") + "\n\n| set | figure | value |\n|---|---|---|\n" + "\n".join(rows) + "\n"
 open(f"{out}/card.md", "w").write(md)
 json.dump(res, open(f"{out}/card.json", "w"), indent=1)
 print(md)

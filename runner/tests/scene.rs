@@ -135,6 +135,13 @@ fn tiled_run_equals_whole_run_and_writes_every_output_with_geotags() {
     assert_eq!(v["tiles"], 40);
     assert!(v["peak_rss_mib"].as_f64().unwrap() > 0.0);
     assert!(v["s_per_mpx"].is_number());
+    // the breakdown counts every core run, each over at least its interior, within the run's time
+    let core = &v["graphs"]["core"];
+    assert_eq!(core["runs"], 40);
+    let scene_mpx = f64::from(w * h) / 1e6;
+    assert!(core["mpx"].as_f64().unwrap() >= 2.0 * scene_mpx);
+    let graph_ms = core["ms"].as_f64().unwrap() + v["graphs"]["cbem"]["ms"].as_f64().unwrap();
+    assert!(graph_ms <= v["timings"]["infer_ms"].as_f64().unwrap());
 
     let disp = read_disparity(&p("d.tif")).unwrap();
     assert_eq!((disp.width, disp.height), (w as usize, h as usize));

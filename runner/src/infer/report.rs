@@ -1,6 +1,6 @@
 //! What `infer` did, as the text or JSON report.
 
-use crate::ort::{Conv3dKernel, ViewStats};
+use crate::ort::{Conv3dKernel, GraphSpend, Spent, ViewStats};
 use crate::post::{fusion, WeightedMedian};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -71,6 +71,9 @@ pub struct InferReport {
     pub disparity_min_max: Option<(f32, f32)>,
     /// Timings.
     pub timings: InferTimings,
+    /// Time and input pixels of each graph during the inference (the rest of `infer_ms` is
+    /// reading, resampling, post-filtering and writing).
+    pub graphs: Spent,
     /// Inference throughput in megapixels per second.
     pub mpx_per_s: f64,
     /// Inference time per megapixel in seconds.
@@ -139,9 +142,42 @@ impl InferReport {
             "time: read {:.1} ms, load {:.1} ms, infer {:.1} ms ({:.2} Mpx/s, {} thread(s)), write {:.1} ms\n",
             t.read_ms, t.load_ms, t.infer_ms, self.mpx_per_s, self.threads, t.write_ms
         );
+        s += &self.breakdown();
         if let Some(m) = self.peak_rss_mib {
             s += &format!("peak memory {m:.0} MiB\n");
         }
         s
+    }
+
+    /// One line: each graph's share of the inference time and the pixels it computed per scene
+    /// pixel, and what the rest took.
+    fn breakdown(&self) -> String {
+        let scene_mpx = (self.width * self.height) as f64 / 1e6;
+        let infer = self.timings.infer_ms;
+        let share = |ms: f64| if infer > 0.0 { 100.0 * ms / infer } else { 0.0 };
+        let part = |name: &str, g: &GraphSpend| {
+            format!(
+                "{name} {:.1} s ({:.0} %, {} run(s), {:.2}x the scene's pixels)",
+                g.ms / 1e3,
+                share(g.ms),
+                g.runs,
+                g.mpx / scene_mpx.max(1e-12)
+            )
+        };
+        let g = &self.graphs;
+        let mut parts = vec![part("core", &g.core)];
+        if g.core_last.runs > 0 {
+            parts.push(part("last stage", &g.core_last));
+        }
+        if g.cbem.runs > 0 {
+            parts.push(part("CBEM", &g.cbem));
+        }
+        let rest = (infer - g.graph_ms()).max(0.0);
+        parts.push(format!(
+            "the rest (reads, resampling, post-filter, writes) {:.1} s ({:.0} %)",
+            rest / 1e3,
+            share(rest)
+        ));
+        format!("where the time went: {}\n", parts.join("; "))
     }
 }

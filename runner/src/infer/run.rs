@@ -13,7 +13,7 @@ use super::plan::{run_tile, Interior, Plan};
 use super::report::{InferReport, InferTimings};
 use super::thumb::Thumb;
 use crate::error::{Param, ParamProblem, RangeError, Result};
-use crate::ort::{self, Conv3dKernel, Engine, ViewStats};
+use crate::ort::{self, Conv3dKernel, Engine, Spent, ViewStats};
 use crate::post::{fusion, Scale, WeightedMedian};
 use cbem_core::contract::{sanitize, INVALID_DISP};
 use cbem_core::io::tiff::{ScanStats, Source};
@@ -337,8 +337,10 @@ impl Matcher {
             job.preview.is_some(),
             job.score.is_some(),
         );
+        let before = self.engine.spent();
         let (scene, infer_ms) =
             self.run_scene(&setup, &mut views, two_way, &mut outs, &mut thumb, &label)?;
+        let graphs = self.engine.spent().since(&before);
         let t = Instant::now();
         outs.finish()?;
         if let Some(p) = &job.preview {
@@ -351,7 +353,7 @@ impl Matcher {
             write_ms: ms_since(t),
         };
         let warnings = views.warnings(Some((&job.left, &job.right)));
-        let done = self.finished(views.size(), scene, timings, warnings);
+        let done = self.finished(views.size(), scene, (timings, graphs), warnings);
         Ok(report(job, &setup, done))
     }
 
@@ -364,8 +366,10 @@ impl Matcher {
         let size = views.size();
         let mut outs = Outputs::memory(size);
         let mut thumb = Thumb::new(size.0, size.1, false, false);
+        let before = self.engine.spent();
         let (scene, infer_ms) =
             self.run_scene(&setup, &mut views, false, &mut outs, &mut thumb, "arrays")?;
+        let graphs = self.engine.spent().since(&before);
         let (disp, score) = outs.finish()?;
         let timings = InferTimings {
             read_ms: 0.0,
@@ -385,7 +389,7 @@ impl Matcher {
             settings: settings.clone(),
             conv3d: self.conv3d,
         };
-        let done = self.finished(size, scene, timings, views.warnings(None));
+        let done = self.finished(size, scene, (timings, graphs), views.warnings(None));
         let report = report(&job, &setup, done);
         let missing = || crate::error::Error::Mismatch("in-memory outputs missing".into());
         Ok(Matched {
@@ -486,7 +490,7 @@ impl Matcher {
         &self,
         size: (usize, usize),
         scene: Scene,
-        timings: InferTimings,
+        (timings, graphs): (InferTimings, Spent),
         warnings: Vec<String>,
     ) -> Finished {
         Finished {
@@ -499,6 +503,7 @@ impl Matcher {
             fused_tiles: scene.fused_tiles,
             tally: scene.tally,
             timings,
+            graphs,
         }
     }
 }
@@ -634,6 +639,7 @@ struct Finished {
     fused_tiles: usize,
     tally: Tally,
     timings: InferTimings,
+    graphs: Spent,
 }
 
 fn report(job: &Job, setup: &Setup, run: Finished) -> InferReport {
@@ -669,6 +675,7 @@ fn report(job: &Job, setup: &Setup, run: Finished) -> InferReport {
             .map(|_| run.tally.consistent as f64 / (w * h) as f64),
         disparity_min_max: run.tally.minmax,
         timings: run.timings,
+        graphs: run.graphs,
         mpx_per_s: if infer_ms > 0.0 {
             mpx / (infer_ms / 1e3)
         } else {

@@ -4,6 +4,7 @@ use super::contract::{check_cbem, check_core, check_core_last};
 use super::conv_op::{Conv3dOp, DOMAIN};
 use super::folder::check_sha;
 use super::rewrite::retarget_conv3d;
+use super::spent::Spent;
 use crate::error::{Error, Result};
 use cbem_core::contract::{
     CBEM_INPUTS, CBEM_OUTPUT, CBEM_RIGHT_INPUT, CORE_INPUTS, CORE_OUTPUTS, SEED_INPUTS,
@@ -16,6 +17,7 @@ use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 use ort::value::TensorRef;
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 /// Whole-view intensity statistics that replace a view's own in the graph's standardisation.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -46,6 +48,8 @@ pub struct Engine {
     /// Run options that hand a session's unused arena memory back after each run: with two
     /// large graphs in turn, each arena would otherwise keep its own peak.
     shrink: ort::session::RunOptions,
+    /// Time and pixels of every graph run since loading.
+    spent: Spent,
 }
 
 /// Which core graph a run uses.
@@ -269,6 +273,7 @@ impl Engine {
             last,
             seeded_upscale: false,
             shrink: shrinking_run_options()?,
+            spent: Spent::default(),
         })
     }
 
@@ -354,6 +359,11 @@ impl Engine {
     /// The model's manifest.
     pub fn manifest(&self) -> &Manifest {
         &self.manifest
+    }
+
+    /// Time and pixels of every graph run since the engine was loaded.
+    pub fn spent(&self) -> Spent {
+        self.spent
     }
 
     /// The model folder.
@@ -478,6 +488,7 @@ impl Engine {
             }
         }
         let dir = self.dir.clone();
+        let started = Instant::now();
         let (session, what) = match graph {
             Graph::Core => (&mut self.session, "core graph"),
             Graph::Last(..) => match self.last.as_mut() {
@@ -521,7 +532,13 @@ impl Engine {
                 data: arr.iter().copied().collect(),
             })
         };
-        Ok((extract(CORE_OUTPUTS[0])?, extract(CORE_OUTPUTS[1])?))
+        let answer = (extract(CORE_OUTPUTS[0])?, extract(CORE_OUTPUTS[1])?);
+        let spend = match graph {
+            Graph::Core => &mut self.spent.core,
+            Graph::Last(..) => &mut self.spent.core_last,
+        };
+        spend.add(w * h, started.elapsed());
+        Ok(answer)
     }
 
     /// CBEM's score of `disparity` (with the core's `sigma`) for the pair, all at the input's
@@ -549,6 +566,7 @@ impl Engine {
         let Some(cb) = self.cbem.as_mut() else {
             return Ok(None);
         };
+        let started = Instant::now();
         let what = "a CBEM input";
         let mut inputs = ort::inputs![
             CBEM_INPUTS[0] => tensor(left, shape, what)?,
@@ -592,10 +610,12 @@ impl Engine {
                 ),
             ));
         }
-        Ok(Some(Plane {
+        let score = Plane {
             width: w,
             height: h,
             data: arr.iter().copied().collect(),
-        }))
+        };
+        self.spent.cbem.add(w * h, started.elapsed());
+        Ok(Some(score))
     }
 }
