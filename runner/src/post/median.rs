@@ -216,18 +216,21 @@ pub fn weighted_median_select(
     let sigma = (p.sigma_rel * guide_std).max(1e-6);
     // Weights by |dI| on a table over [0, 6 sigma]; beyond it they are below 1e-7 of the centre.
     let span = 6.0 * sigma;
-    let lut: Vec<f32> = (0..LUT)
+    // one more entry, 0, for every difference beyond the table: the lookup needs no branch
+    let lut: Vec<f32> = (0..=LUT)
         .map(|i| {
             let t = i as f32 / (LUT - 1) as f32 * 6.0;
-            (-0.5 * t * t).exp()
+            if i < LUT {
+                (-0.5 * t * t).exp()
+            } else {
+                0.0
+            }
         })
         .collect();
     let to_index = (LUT - 1) as f32 / span;
     let weight = |di: f32| -> f32 {
-        // `as usize` saturates, so a huge difference lands beyond the table
-        lut.get((di.abs() * to_index) as usize)
-            .copied()
-            .unwrap_or(0.0)
+        // `as usize` saturates (and sends NaN to 0), so a huge difference lands on the last entry
+        lut[((di.abs() * to_index) as usize).min(LUT)]
     };
     let ok = usable;
     let r = p.radius as isize;
@@ -241,7 +244,7 @@ pub fn weighted_median_select(
             let (weight, ok) = (&weight, &ok);
             scope.spawn(move || {
                 let cap = (2 * p.radius + 1).pow(2) * cands.len();
-                let mut buf: Vec<(f32, f32)> = Vec::with_capacity(cap);
+                let mut scratch = Scratch::new(cap);
                 for (k, o) in chunk.iter_mut().enumerate() {
                     let xu = k % w;
                     if xu < rx0 || xu >= rx1 {
@@ -254,7 +257,7 @@ pub fn weighted_median_select(
                         continue;
                     }
                     let g0 = guide.data[y as usize * w + x as usize];
-                    buf.clear();
+                    let (buf, mut n) = (&mut scratch.votes, 0usize);
                     let mut total = 0f32;
                     let (xa, xb) = (
                         (x - r).max(0) as usize,
@@ -264,11 +267,11 @@ pub fn weighted_median_select(
                         let row = yy as usize * w;
                         let grow = &guide.data[row + xa..=row + xb];
                         let window = (row, xa, xb, g0);
-                        gather_row(cands, grow, window, weight, &mut buf, &mut total);
+                        gather_row(cands, grow, window, weight, (buf, &mut n), &mut total);
                     }
                     let m = match select {
-                        Select::Quick => select_weighted(&mut buf, 0.5 * total),
-                        Select::Histogram => select_histogram(&mut buf, 0.5 * total),
+                        Select::Quick => select_weighted(&mut buf[..n], 0.5 * total),
+                        Select::Histogram => scratch.select_histogram(n, 0.5 * total),
                     };
                     *o = m.unwrap_or(c);
                 }
@@ -278,16 +281,18 @@ pub fn weighted_median_select(
     Plane::new(w, h, out)
 }
 
-/// Pushes every candidate's (value, weight) over one window row onto `buf` and adds the weights
-/// to `total` (one running sum, in the same order as ever, so results stay bit-identical).
-/// `window` = (row start, first and last column, the centre's guide value). The guide weights
-/// of the row are looked up once and shared by the candidates.
+/// Writes every candidate's usable (value, weight) over one window row into `buf` from `*n` on,
+/// advancing `*n`, and adds the weights to `total` (one running sum, in the same order as ever,
+/// so results stay bit-identical). `window` = (row start, first and last column, the centre's
+/// guide value). The guide weights of the row are looked up once and shared by the candidates.
+/// Each vote is written unconditionally and kept by advancing the count: whether a neighbour
+/// votes follows the image's edges, which a branch would mispredict.
 fn gather_row(
     cands: &[(&Plane, Option<&[f32]>)],
     grow: &[f32],
     (row, xa, xb, g0): (usize, usize, usize, f32),
     weight: &impl Fn(f32) -> f32,
-    buf: &mut Vec<(f32, f32)>,
+    (buf, n): (&mut [(f32, f32)], &mut usize),
     total: &mut f32,
 ) {
     let mut wts = [0f32; 2 * WeightedMedian::MAX_RADIUS + 1];
@@ -295,25 +300,25 @@ fn gather_row(
     for (w, &g) in wts.iter_mut().zip(grow) {
         *w = weight(g - g0);
     }
+    let mut keep = |v: f32, wt: f32| {
+        buf[*n] = (v, wt);
+        let kept = wt > 0.0 && usable(v);
+        *n += usize::from(kept);
+        // adding +0.0 leaves the (non-negative) running sum bit for bit as it was
+        *total += if kept { wt } else { 0.0 };
+    };
     for (cand, votes) in cands {
         let drow = &cand.data[row + xa..=row + xb];
         match votes {
             None => {
                 for (&v, &wt) in drow.iter().zip(wts.iter()) {
-                    if wt > 0.0 && usable(v) {
-                        buf.push((v, wt));
-                        *total += wt;
-                    }
+                    keep(v, wt);
                 }
             }
             Some(sup) => {
                 let srow = &sup[row + xa..=row + xb];
                 for ((&v, &wg), &m) in drow.iter().zip(wts.iter()).zip(srow) {
-                    let wt = wg * m;
-                    if wt > 0.0 && usable(v) {
-                        buf.push((v, wt));
-                        *total += wt;
-                    }
+                    keep(v, wg * m);
                 }
             }
         }
@@ -368,52 +373,97 @@ fn select_weighted(buf: &mut [(f32, f32)], mut target: f32) -> Option<f32> {
     s.last().map(|p| p.0)
 }
 
-/// [`Select::Histogram`]: the same answer as [`select_weighted`]. The votes are binned over their
-/// own [min, max], the bin where the cumulative weight reaches `target` is found, and only its
-/// votes (moved to the front) go through the exact select, with the weight below the bin taken
-/// off the target. Bins are ordered by value, so every vote below that bin is smaller than every
-/// vote in it.
+/// One thread's buffers for the windows it filters, allocated once.
+struct Scratch {
+    /// The window's votes in gathering order (room for every pixel of every candidate).
+    votes: Vec<(f32, f32)>,
+    /// Each vote's histogram bin.
+    bins: Vec<u8>,
+    /// The votes of the bin that holds the median, in gathering order.
+    pick: Vec<(f32, f32)>,
+}
+
+impl Scratch {
+    fn new(cap: usize) -> Scratch {
+        Scratch {
+            votes: vec![(0.0, 0.0); cap],
+            bins: vec![0; cap],
+            pick: vec![(0.0, 0.0); cap],
+        }
+    }
+
+    /// [`Select::Histogram`] over the first `n` votes: the same answer as [`select_weighted`].
+    /// The votes are binned over their own [min, max], the bin where the cumulative weight
+    /// reaches `target` is found, and only its votes (copied out in gathering order) go through
+    /// the exact select, with the weight below the bin taken off the target. Bins are ordered by
+    /// value, so every vote below that bin is smaller than every vote in it.
+    fn select_histogram(&mut self, n: usize, target: f32) -> Option<f32> {
+        let buf = &mut self.votes[..n];
+        if n <= 2 * HIST_BINS {
+            // the bins would hold about one vote each: the quickselect is as cheap
+            return select_weighted(buf, target);
+        }
+        let (lo, hi) = value_range(buf);
+        if lo >= hi {
+            return Some(lo);
+        }
+        // (HIST_BINS - 0.5) / span keeps the maximum inside the last bin despite rounding
+        let scale = (HIST_BINS as f32 - 0.5) / (hi - lo);
+        let mut hist = [0f32; HIST_BINS];
+        for (&(v, w), b) in buf.iter().zip(self.bins.iter_mut()) {
+            let i = (((v - lo) * scale) as usize).min(HIST_BINS - 1);
+            *b = i as u8;
+            hist[i] += w;
+        }
+        let mut below = 0f32;
+        let mut k = HIST_BINS - 1;
+        for (i, &h) in hist.iter().enumerate() {
+            if below + h >= target {
+                k = i;
+                break;
+            }
+            below += h;
+        }
+        if k == HIST_BINS - 1 && below + hist[k] < target {
+            // rounding left the total short of the target: the sorted scan's answer is the maximum
+            return Some(hi);
+        }
+        let mut m = 0;
+        for (&vote, &b) in buf.iter().zip(&self.bins[..n]) {
+            self.pick[m] = vote;
+            m += usize::from(usize::from(b) == k);
+        }
+        select_weighted(&mut self.pick[..m], target - below).or(Some(hi))
+    }
+}
+
+/// The smallest and largest value of the votes, eight lanes at a time (the votes are finite, so
+/// the order of the comparisons cannot change the answer).
+fn value_range(buf: &[(f32, f32)]) -> (f32, f32) {
+    let (mut lo, mut hi) = ([f32::INFINITY; 8], [f32::NEG_INFINITY; 8]);
+    let chunks = buf.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for j in 0..8 {
+            lo[j] = lo[j].min(c[j].0);
+            hi[j] = hi[j].max(c[j].0);
+        }
+    }
+    for (j, &(v, _)) in rest.iter().enumerate() {
+        lo[j] = lo[j].min(v);
+        hi[j] = hi[j].max(v);
+    }
+    let lo = lo.iter().fold(f32::INFINITY, |a, &b| a.min(b));
+    let hi = hi.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    (lo, hi)
+}
+
+/// [`Scratch::select_histogram`] on a slice of votes (the tests compare it with a sorted scan).
+#[cfg(test)]
 fn select_histogram(buf: &mut [(f32, f32)], target: f32) -> Option<f32> {
-    if buf.len() <= 2 * HIST_BINS {
-        // the bins would hold about one vote each: the quickselect is as cheap
-        return select_weighted(buf, target);
-    }
-    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
-    for &(v, _) in buf.iter() {
-        lo = lo.min(v);
-        hi = hi.max(v);
-    }
-    if lo >= hi {
-        return Some(lo);
-    }
-    // (HIST_BINS - 0.5) / span keeps the maximum inside the last bin despite rounding
-    let scale = (HIST_BINS as f32 - 0.5) / (hi - lo);
-    let bin = |v: f32| (((v - lo) * scale) as usize).min(HIST_BINS - 1);
-    let mut hist = [0f32; HIST_BINS];
-    for &(v, w) in buf.iter() {
-        hist[bin(v)] += w;
-    }
-    let mut below = 0f32;
-    let mut k = HIST_BINS - 1;
-    for (i, &h) in hist.iter().enumerate() {
-        if below + h >= target {
-            k = i;
-            break;
-        }
-        below += h;
-    }
-    if k == HIST_BINS - 1 && below + hist[k] < target {
-        // rounding left the total short of the target: the sorted scan's answer is the maximum
-        return Some(hi);
-    }
-    let mut n = 0;
-    for i in 0..buf.len() {
-        if bin(buf[i].0) == k {
-            buf.swap(n, i);
-            n += 1;
-        }
-    }
-    select_weighted(&mut buf[..n], target - below).or(Some(hi))
+    let mut s = Scratch::new(buf.len());
+    s.votes.copy_from_slice(buf);
+    s.select_histogram(buf.len(), target)
 }
 
 /// Standard deviation of a plane's finite values (the guide scale of one whole image).
