@@ -127,6 +127,9 @@ pub enum Select {
 /// per bin for the exact select.
 pub const HIST_BINS: usize = 64;
 
+// The histogram select stores each vote's bin in a byte.
+const _: () = assert!(HIST_BINS <= 256, "bin indices must fit a u8");
+
 /// Whether a disparity value is usable: finite and not the invalid marker.
 pub fn usable(v: f32) -> bool {
     v.is_finite() && v != INVALID_DISP
