@@ -3,7 +3,8 @@
 # settings (scales 1 and 1.75), at the previous default --scales 1,2, with the seeded last-stage
 # upscaled pass (--upscaled-pass last) and with --scales 1 on a
 # SIZE x SIZE scene (default 2048) mirrored from the bundled sample pair, the default and
-# --scales 1 with each 3-D convolution kernel forced (--conv3d cbem / onnxruntime; the kernel
+# --scales 1 with each 3-D convolution kernel forced (--conv3d cbem / onnxruntime, and
+# cbem-bf16 where the binary has it: bf16 operands, or cbem where the CPU lacks them; the kernel
 # column says which one each row ran: the default, auto, picks by instruction set), then the core graph
 # alone on one whole 1024 px window, each the median of REPS runs (default 3) made side by side in
 # this one invocation. Each configuration runs in its own process, so that its peak RSS is its own.
@@ -62,7 +63,9 @@ for bin in "${RUNS[@]}"; do
     fi
     row "--scales 1$tag" "$bin" "$T/scene" --scales 1
     if "$bin" --help | grep -q -- --conv3d; then
-        for k in cbem onnxruntime; do
+        kernels=(cbem onnxruntime)
+        "$bin" --help | grep -q cbem-bf16 && kernels+=(cbem-bf16)
+        for k in "${kernels[@]}"; do
             row "default, --conv3d $k$tag" "$bin" "$T/scene" --conv3d "$k"
             row "--scales 1, --conv3d $k$tag" "$bin" "$T/scene" --scales 1 --conv3d "$k"
         done

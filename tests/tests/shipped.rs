@@ -252,8 +252,9 @@ fn shipped_core_graphs_are_this_builds_emission() {
 /// How far the runner's 3-D convolution kernel (`--conv3d cbem`) may move `models/default`'s
 /// disparity from onnxruntime's Conv: both sum the same products in float32, in another order
 /// (register blocks against im2col + SGEMM), and three soft-argmin stages pass the rounding on.
-/// Measured on a 1024 px window: 7.7e-4 px at most, 7e-6 on average. A wrong tap, pad or
-/// weight layout moves disparities by pixels.
+/// Measured on a 1024 px window: 7.7e-4 px at most, 7e-6 on average; on this sample, with the
+/// hourglasses' upsampling on the runner's kernel too, 1.2e-3 at most, 5.6e-6 on average. A
+/// wrong tap, pad or weight layout moves disparities by pixels.
 const KERNEL_PARITY_MAX_PX: f32 = 2e-3;
 const KERNEL_PARITY_MEAN_PX: f64 = 1e-4;
 
@@ -268,7 +269,8 @@ fn the_runners_conv3d_kernel_matches_onnxruntimes_conv_on_the_default_model() {
     let mut ours = Engine::load_with(&env, &dir, 2, Conv3dKernel::Cbem).unwrap();
     let mut theirs = Engine::load_with(&env, &dir, 2, Conv3dKernel::Onnxruntime).unwrap();
     // the aggregation's stride-1 3x3x3 convolutions: 1x1x1 and strided ones stay onnxruntime's
-    // (22 of them in `models/default`, 15 of which absorb the LeakyRelu after them)
+    // (22 of them in `models/default`, 15 of which absorb the LeakyRelu after them); the
+    // hourglasses' upsampling ConvTranspose nodes run on the runner's kernel too
     let (nodes, fused) = ours.conv3d_nodes();
     assert!(nodes >= 20 && fused >= 10, "{nodes} nodes, {fused} fused");
     assert_eq!(theirs.conv3d_nodes(), (0, 0));
@@ -295,4 +297,56 @@ fn the_runners_conv3d_kernel_matches_onnxruntimes_conv_on_the_default_model() {
     assert!(max <= KERNEL_PARITY_MAX_PX, "max {max}");
     assert!(mean <= KERNEL_PARITY_MEAN_PX, "mean {mean}");
     assert!(smax <= KERNEL_PARITY_MAX_PX, "sigma max {smax}");
+}
+
+/// How far bf16 operands (`--conv3d cbem-bf16`) may move `models/default`'s core disparity on
+/// the bundled sample from onnxruntime's f32 Conv. Each operand keeps 8 significant bits (a
+/// relative rounding of at most 2^-9), which the cost volumes' soft-argmin turns into
+/// hundredths of a pixel, and into whole pixels only where two hypotheses are nearly tied:
+/// measured 7.0e-3 px on average and no pixel over 1 px on this sample, 7.0e-3 and 0.023 % of
+/// the pixels on the 2048 px mosaic of docs/DESIGN.md §8. The bounds are about four and ten
+/// times those figures; a wrong pair
+/// layout or packing moves most pixels by pixels (a swapped weight pair did in the kernel test).
+const BF16_MEAN_PX: f64 = 0.03;
+const BF16_OVER_1PX: f64 = 0.002;
+
+#[test]
+fn bf16_operands_stay_near_onnxruntimes_f32_on_the_default_model() {
+    use cbem_runner::ort::Conv3dKernel;
+    if Conv3dKernel::CbemBf16.resolve() != Conv3dKernel::CbemBf16 {
+        eprintln!("no AVX-512 BF16 kernel on this CPU: nothing to check");
+        return;
+    }
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = root.join("models/default");
+    let lib = cbem_runner::ort::locate(None)
+        .unwrap_or_else(|e| panic!("{e} (run scripts/setup-ort.sh first)"));
+    let env = cbem_runner::ort::init(&lib).unwrap();
+    let mut ours = Engine::load_with(&env, &dir, 2, Conv3dKernel::CbemBf16).unwrap();
+    let mut theirs = Engine::load_with(&env, &dir, 2, Conv3dKernel::Onnxruntime).unwrap();
+    let pairs = cbem_core::dataset::list_pairs(
+        &root.join("samples/city-c"),
+        cbem_core::dataset::Format::Us3d,
+    )
+    .unwrap();
+    let s = cbem_core::dataset::load_sample(&pairs[0]).unwrap();
+    let (a, _) = ours.core(&s.left, &s.right, None).unwrap();
+    let (b, _) = theirs.core(&s.left, &s.right, None).unwrap();
+    let d: Vec<f64> = a
+        .data
+        .iter()
+        .zip(&b.data)
+        .map(|(p, q)| f64::from((p - q).abs()))
+        .collect();
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    let over = d.iter().filter(|&&v| v > 1.0).count() as f64 / d.len() as f64;
+    eprintln!(
+        "bf16 operands vs onnxruntime f32: disparity mean {mean:.2e} px, {over:.2e} over 1 px"
+    );
+    assert!(
+        mean > 0.0,
+        "bf16 operands changed nothing: the f32 path ran"
+    );
+    assert!(mean <= BF16_MEAN_PX, "mean {mean}");
+    assert!(over <= BF16_OVER_1PX, "over 1 px {over}");
 }

@@ -29,8 +29,9 @@ pub struct Cli {
     #[arg(long, global = true, value_name = "N", help_heading = "Global options")]
     pub threads: Option<usize>,
     /// Which kernel runs the models' 3-D convolutions: cbem (the project's, as an onnxruntime
-    /// custom operator, where AVX-512 or AVX2 is available), onnxruntime (its own Conv), or
-    /// auto (cbem with AVX-512, where it is the faster, onnxruntime otherwise).
+    /// custom operator, where AVX-512 or AVX2 is available), cbem-bf16 (the same with bf16
+    /// operands and f32 sums, where AVX-512 BF16 is available; else as cbem), onnxruntime (its
+    /// own Conv), or auto (cbem with AVX-512, where it is the faster, onnxruntime otherwise).
     #[arg(
         long,
         global = true,

@@ -1,7 +1,7 @@
 //! One loaded model: its manifest and the onnxruntime sessions on its core and CBEM graphs.
 
 use super::contract::{check_cbem, check_core, check_core_last};
-use super::conv_op::{Conv3dOp, DOMAIN};
+use super::conv_op::{Conv3dOp, ConvUp3dOp, DOMAIN};
 use super::folder::check_sha;
 use super::rewrite::retarget_conv3d;
 use super::spent::Spent;
@@ -74,6 +74,11 @@ pub enum Conv3dKernel {
     /// are retargeted when a graph is loaded; the model files stay standard ONNX. Without a
     /// register-blocked kernel (AVX-512, or AVX2 + FMA) it falls back to onnxruntime's Conv.
     Cbem,
+    /// [`Conv3dKernel::Cbem`] with bf16 operands and f32 sums on the AVX-512 BF16 kernel
+    /// (twice the multiply-adds per instruction; the disparity moves, docs/DESIGN.md §8).
+    /// Without that kernel it runs as [`Conv3dKernel::Cbem`] would, and the report says so.
+    #[serde(rename = "cbem-bf16")]
+    CbemBf16,
     /// onnxruntime's own Conv.
     Onnxruntime,
 }
@@ -83,7 +88,8 @@ impl Conv3dKernel {
     pub fn resolve(self) -> Conv3dKernel {
         let own = match self {
             Conv3dKernel::Auto => cbem_conv::wide_kernel(),
-            Conv3dKernel::Cbem => cbem_conv::fast_kernel(),
+            Conv3dKernel::CbemBf16 if cbem_conv::bf16_kernel() => return Conv3dKernel::CbemBf16,
+            Conv3dKernel::Cbem | Conv3dKernel::CbemBf16 => cbem_conv::fast_kernel(),
             Conv3dKernel::Onnxruntime => false,
         };
         if own {
@@ -100,19 +106,23 @@ impl std::str::FromStr for Conv3dKernel {
         match s {
             "auto" => Ok(Conv3dKernel::Auto),
             "cbem" => Ok(Conv3dKernel::Cbem),
+            "cbem-bf16" => Ok(Conv3dKernel::CbemBf16),
             "onnxruntime" => Ok(Conv3dKernel::Onnxruntime),
-            _ => Err(format!("expected auto, cbem or onnxruntime, got {s:?}")),
+            _ => Err(format!(
+                "expected auto, cbem, cbem-bf16 or onnxruntime, got {s:?}"
+            )),
         }
     }
 }
 
-/// The custom operator domain for [`Conv3dKernel::Cbem`], its kernels sized for `threads` (one
-/// per session, which keeps it alive).
-fn conv_domain(threads: usize) -> Result<OperatorDomain> {
+/// The custom operator domain for [`Conv3dKernel::Cbem`] (bf16 operands with `bf16`), its
+/// kernels sized for `threads` (one per session, which keeps it alive).
+fn conv_domain(threads: usize, bf16: bool) -> Result<OperatorDomain> {
     let ctx = || "registering the 3-D convolution operator".to_string();
-    let op = Conv3dOp::new(threads);
+    let op = Conv3dOp::new(threads, bf16);
     let domain = OperatorDomain::new(DOMAIN)
         .and_then(|d| d.add(op))
+        .and_then(|d| d.add(ConvUp3dOp::new(threads)))
         .map_err(|e| Error::ort(ctx(), e))?;
     Ok(domain)
 }
@@ -138,11 +148,12 @@ fn build_session(
         path: file.to_path_buf(),
         source,
     })?;
-    let retargeted = match conv.resolve() {
-        Conv3dKernel::Cbem => {
+    let conv = conv.resolve();
+    let retargeted = match conv {
+        Conv3dKernel::Cbem | Conv3dKernel::CbemBf16 => {
             let r =
                 retarget_conv3d(&bytes).map_err(|e| Error::model(dir, format!("{name}: {e}")))?;
-            (r.nodes > 0).then_some((r.bytes, (r.nodes, r.fused)))
+            (r.nodes + r.ups > 0).then_some((r.bytes, (r.nodes, r.fused)))
         }
         Conv3dKernel::Auto | Conv3dKernel::Onnxruntime => None,
     };
@@ -165,7 +176,7 @@ fn build_session(
     match retargeted {
         Some((bytes, nodes)) => {
             b = b
-                .with_operators(conv_domain(threads)?)
+                .with_operators(conv_domain(threads, conv == Conv3dKernel::CbemBf16)?)
                 .map_err(|e| Error::ort(ctx(), ort::Error::<()>::from(e)))?;
             let s = b
                 .commit_from_memory(&bytes)

@@ -1,5 +1,6 @@
-//! Retargets a model's 3-D convolutions to the runner's own kernel operator
-//! ([`super::conv_op`], docs/DESIGN.md §8) by editing the serialized ONNX model in place.
+//! Retargets a model's 3-D convolutions and its hourglasses' upsampling transposed
+//! convolutions to the runner's own kernel operators ([`super::conv_op`], docs/DESIGN.md §8)
+//! by editing the serialized ONNX model in place.
 //!
 //! The model folders keep their standard graphs (any runtime runs them, the checksums stay
 //! valid); the runner rewrites the bytes it hands onnxruntime. It works on the protobuf wire
@@ -9,7 +10,7 @@
 //! NodeProto.op_type = 4, NodeProto.attribute = 5, NodeProto.domain = 7, AttributeProto.name =
 //! 1, .s = 4, .ints = 8, OperatorSetIdProto.domain = 1, .version = 2.
 
-use super::conv_op::{CONV3D_OP, DOMAIN, DOMAIN_VERSION, LEAKY_ATTR};
+use super::conv_op::{CONV3D_OP, DOMAIN, DOMAIN_VERSION, LEAKY_ATTR, UP3D_OP};
 use std::collections::HashMap;
 
 /// What a rewrite did.
@@ -19,6 +20,8 @@ pub struct Rewritten {
     pub bytes: Vec<u8>,
     /// How many Conv nodes now run on the runner's kernel.
     pub nodes: usize,
+    /// How many ConvTranspose nodes now run on the runner's upsampling kernel.
+    pub ups: usize,
     /// How many of them absorbed the activation that followed them.
     pub fused: usize,
 }
@@ -165,6 +168,39 @@ fn eligible(node: &[Field<'_>]) -> Result<bool, Malformed> {
     Ok(kernel == Some(true))
 }
 
+/// Whether a ConvTranspose node is the one shape the upsampling kernel computes: 3x3x3, stride
+/// 2, padding 1 and output padding 1 on every axis, one group, no dilation, no output shape.
+fn eligible_up(node: &[Field<'_>]) -> Result<bool, Malformed> {
+    let mut seen = 0;
+    for a in node.iter().filter(|f| f.num == 5 && f.wire == 2) {
+        let attr = fields(a.payload)?;
+        let name = attr
+            .iter()
+            .find(|f| f.num == 1)
+            .map_or(&[][..], |f| f.payload);
+        let v = ints(&attr)?;
+        let want: &[i64] = match name {
+            b"kernel_shape" => &[3, 3, 3],
+            b"strides" => &[2, 2, 2],
+            b"pads" => &[1; 6],
+            b"output_padding" => &[1, 1, 1],
+            b"dilations" => &[1, 1, 1],
+            b"group" => {
+                if attr.iter().any(|f| f.num == 3 && f.value != 1) {
+                    return Ok(false);
+                }
+                continue;
+            }
+            _ => return Ok(false),
+        };
+        if v != want {
+            return Ok(false);
+        }
+        seen += usize::from(name != b"dilations");
+    }
+    Ok(seen == 4)
+}
+
 /// One node of the graph: its field, op type, domain, inputs and outputs.
 struct Node<'a> {
     fields: Vec<Field<'a>>,
@@ -233,13 +269,13 @@ impl<'a> Node<'a> {
     }
 }
 
-/// The Conv node `conv` retargeted to the kernel operator, writing `out` instead of its own
+/// The node `conv` retargeted to the kernel operator `op`, writing `out` instead of its own
 /// output, with a fused activation of slope `leaky` when given.
-fn retargeted(conv: &Node<'_>, out: Option<&[u8]>, leaky: Option<f32>) -> Vec<u8> {
+fn retargeted(conv: &Node<'_>, op: &str, out: Option<&[u8]>, leaky: Option<f32>) -> Vec<u8> {
     let mut b = Vec::new();
     for x in conv.fields.iter().filter(|x| x.num != 7) {
         match (x.num, out) {
-            (4, _) => put_bytes(&mut b, 4, CONV3D_OP.as_bytes()),
+            (4, _) => put_bytes(&mut b, 4, op.as_bytes()),
             (2, Some(o)) => put_bytes(&mut b, 2, o),
             _ => b.extend_from_slice(x.whole),
         }
@@ -259,8 +295,9 @@ fn retargeted(conv: &Node<'_>, out: Option<&[u8]>, leaky: Option<f32>) -> Vec<u8
 
 /// The graph with its eligible Conv nodes retargeted; a Conv whose output only feeds one
 /// LeakyRelu or Relu (and is no graph output) absorbs it, as onnxruntime's own Conv fusion
-/// would. Returns the graph and how many nodes were retargeted and fused.
-fn graph(buf: &[u8]) -> Result<(Vec<u8>, usize, usize), Malformed> {
+/// would; eligible ConvTranspose nodes go to the upsampling operator. Returns the graph, how
+/// many Conv nodes were retargeted and fused, and how many ConvTranspose nodes retargeted.
+fn graph(buf: &[u8]) -> Result<(Vec<u8>, [usize; 3]), Malformed> {
     let top = fields(buf)?;
     let mut nodes = Vec::new();
     for (i, f) in top.iter().enumerate() {
@@ -285,7 +322,13 @@ fn graph(buf: &[u8]) -> Result<(Vec<u8>, usize, usize), Malformed> {
     }
     let mut replace: HashMap<usize, Vec<u8>> = HashMap::new();
     let mut dropped = std::collections::HashSet::new();
+    let mut ups = 0;
     for (k, (i, n)) in nodes.iter().enumerate() {
+        if n.op == b"ConvTranspose" && n.standard() && eligible_up(&n.fields)? {
+            replace.insert(*i, retargeted(n, UP3D_OP, None, None));
+            ups += 1;
+            continue;
+        }
         if n.op != b"Conv" || !n.standard() || !eligible(&n.fields)? {
             continue;
         }
@@ -302,9 +345,9 @@ fn graph(buf: &[u8]) -> Result<(Vec<u8>, usize, usize), Malformed> {
         let bytes = match fuse {
             Some((j, out, alpha)) => {
                 dropped.insert(nodes[j].0);
-                retargeted(n, Some(out), Some(alpha))
+                retargeted(n, CONV3D_OP, Some(out), Some(alpha))
             }
-            None => retargeted(n, None, None),
+            None => retargeted(n, CONV3D_OP, None, None),
         };
         replace.insert(*i, bytes);
     }
@@ -318,20 +361,21 @@ fn graph(buf: &[u8]) -> Result<(Vec<u8>, usize, usize), Malformed> {
             None => out.extend_from_slice(f.whole),
         }
     }
-    Ok((out, replace.len(), dropped.len()))
+    Ok((out, [replace.len() - ups, dropped.len(), ups]))
 }
 
-/// Retargets every eligible 3-D Conv node of the serialized `model` to the runner's kernel
-/// operator and declares its domain; a model without one comes back unchanged.
+/// Retargets every eligible 3-D Conv and ConvTranspose node of the serialized `model` to the
+/// runner's kernel operators and declares their domain; a model without one comes back
+/// unchanged.
 pub fn retarget_conv3d(model: &[u8]) -> Result<Rewritten, Malformed> {
     let mut out = Vec::with_capacity(model.len() + 1024);
-    let (mut nodes, mut fused) = (0, 0);
+    let (mut nodes, mut fused, mut ups) = (0, 0, 0);
     let mut declared = false;
     for f in fields(model)? {
         match (f.num, f.wire) {
             (7, 2) => {
-                let (g, n, k) = graph(f.payload)?;
-                (nodes, fused) = (nodes + n, fused + k);
+                let (g, [n, k, u]) = graph(f.payload)?;
+                (nodes, fused, ups) = (nodes + n, fused + k, ups + u);
                 put_bytes(&mut out, 7, &g);
             }
             (8, 2) => {
@@ -344,10 +388,11 @@ pub fn retarget_conv3d(model: &[u8]) -> Result<Rewritten, Malformed> {
             _ => out.extend_from_slice(f.whole),
         }
     }
-    if nodes == 0 {
+    if nodes + ups == 0 {
         return Ok(Rewritten {
             bytes: model.to_vec(),
             nodes,
+            ups,
             fused,
         });
     }
@@ -361,6 +406,7 @@ pub fn retarget_conv3d(model: &[u8]) -> Result<Rewritten, Malformed> {
     Ok(Rewritten {
         bytes: out,
         nodes,
+        ups,
         fused,
     })
 }
@@ -474,6 +520,39 @@ mod tests {
         cut.truncate(cut.len() - 3);
         assert!(retarget_conv3d(&cut).is_err());
         assert!(retarget_conv3d(&[0x0b, 0x01]).is_err());
+    }
+
+    fn conv_transpose(strides: &[i64]) -> Vec<u8> {
+        let mut n = Vec::new();
+        for s in ["x", "w", "b"] {
+            put_bytes(&mut n, 1, s.as_bytes());
+        }
+        put_bytes(&mut n, 2, b"u");
+        put_bytes(&mut n, 4, b"ConvTranspose");
+        put_bytes(&mut n, 5, &attr_ints("kernel_shape", &[3, 3, 3], false));
+        put_bytes(&mut n, 5, &attr_ints("pads", &[1; 6], false));
+        put_bytes(&mut n, 5, &attr_ints("strides", strides, true));
+        put_bytes(&mut n, 5, &attr_ints("output_padding", &[1, 1, 1], false));
+        n
+    }
+
+    #[test]
+    fn only_the_doubling_transposed_convolution_goes_to_the_upsampling_kernel() {
+        let nodes = vec![conv_transpose(&[2, 2, 2]), conv_transpose(&[1, 1, 1])];
+        let r = retarget_conv3d(&model(&nodes)).unwrap();
+        assert_eq!((r.nodes, r.ups), (0, 1));
+        let top = fields(&r.bytes).unwrap();
+        let g = fields(top.iter().find(|f| f.num == 7).unwrap().payload).unwrap();
+        let got: Vec<_> = g
+            .iter()
+            .filter(|f| f.num == 1)
+            .map(|f| op_and_domain(f.payload))
+            .collect();
+        let ours = (UP3D_OP.as_bytes().to_vec(), DOMAIN.as_bytes().to_vec());
+        assert_eq!(got, vec![ours, (b"ConvTranspose".to_vec(), vec![])]);
+        assert!(top
+            .iter()
+            .any(|f| f.num == 8 && f.payload.windows(7).any(|w| w == b"ai.cbem")));
     }
 
     fn leaky(input: &str, out: &str, alpha: f32) -> Vec<u8> {

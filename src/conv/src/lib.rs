@@ -5,14 +5,18 @@
 
 #![warn(missing_docs)]
 
+mod bf16;
 mod engine;
 mod geom;
 mod implicit;
 mod micro;
 mod slab;
+mod up;
 
+pub use bf16::{bf16_kernel, conv_fwd_bf16_into, from_bf16, to_bf16};
 pub use engine::{bias_grad, conv_bwd_data, conv_bwd_weight, conv_fwd, conv_fwd_f32_into, Elem};
 pub use geom::{Geom, Parallel, Rayon};
+pub use up::{conv_up_into, UpGeom};
 
 /// Whether this process runs a register-blocked kernel (AVX-512 or AVX2 + FMA, unless
 /// `CBEM_KERNELS_PORTABLE` is set); without one the kernels fall back to im2col + the gemm

@@ -179,7 +179,7 @@ unsafe fn block_at(
 /// is there when `accumulate`, only the lanes of `mk`.
 #[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn store_rows<const V: usize>(
+pub(super) unsafe fn store_rows<const V: usize>(
     acc: &[[__m512; V]],
     c: *mut f32,
     ldc: usize,
@@ -201,7 +201,7 @@ unsafe fn store_rows<const V: usize>(
     }
 }
 
-fn lane_masks<const V: usize>(nc: usize) -> [__mmask16; V] {
+pub(super) fn lane_masks<const V: usize>(nc: usize) -> [__mmask16; V] {
     let mut m = [0 as __mmask16; V];
     for (j, x) in m.iter_mut().enumerate() {
         let l = nc.saturating_sub(16 * j).min(16);

@@ -64,3 +64,46 @@ pub(crate) unsafe fn gemm_at(
         unreachable!("no register-blocked kernel on a non-x86 target")
     }
 }
+
+/// `C[0..rows, 0..cols] (+)= A * B` on the AVX-512 BF16 kernel: A packed as bf16 tap pairs in
+/// blocks of `mr` rows for `nv` vectors, B row k (bf16 pairs) at `b + offs[k]`, one per pair.
+///
+/// # Safety
+/// `crate::bf16::bf16_kernel()` holds; B rows are readable for `cols` pairs, `c` writable.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_bf16(
+    pa: (&[u32], usize, usize),
+    rows: usize,
+    b: *const u32,
+    offs: &[usize],
+    c: &Mat,
+    cols: usize,
+    accumulate: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    super::avx512bf::gemm(pa, rows, offs.len(), b, offs, c, cols, accumulate);
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (pa, rows, b, offs, c, cols, accumulate);
+        unreachable!("no bf16 kernel on a non-x86 target")
+    }
+}
+
+/// `dst[x]` = the bf16 pair (`lo[x]`, `hi[x]` or 0), x < n, rounded to nearest even.
+///
+/// # Safety
+/// `crate::bf16::bf16_kernel()` holds; the pointers are valid for `n` values.
+pub(crate) unsafe fn interleave_bf16(
+    lo: *const f32,
+    hi: Option<*const f32>,
+    dst: *mut u32,
+    n: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    super::avx512bf::interleave(lo, hi, dst, n);
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (lo, hi, dst, n);
+        unreachable!("no bf16 kernel on a non-x86 target")
+    }
+}

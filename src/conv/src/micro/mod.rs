@@ -9,10 +9,12 @@
 mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+#[cfg(target_arch = "x86_64")]
+mod avx512bf;
 mod dispatch;
 mod isa;
 mod pack;
 
-pub(crate) use dispatch::{gemm_at, gemm_packed};
+pub(crate) use dispatch::{gemm_at, gemm_bf16, gemm_packed, interleave_bf16};
 pub(crate) use isa::{enabled, wide};
-pub(crate) use pack::{pack_a, BLayout, Mat, Packed};
+pub(crate) use pack::{avx512_shape, pack_a, BLayout, Mat, Packed};

@@ -26,6 +26,12 @@ fn pick_shape(isa: Isa, rows: usize, cols: usize) -> (usize, usize) {
     )
 }
 
+/// The AVX-512 block shape for a `rows x cols` output (the bf16 kernel's blocks are the f32
+/// kernel's, a lane holding a pair of taps instead of one).
+pub(crate) fn avx512_shape(rows: usize, cols: usize) -> (usize, usize) {
+    pick_shape(Isa::Avx512, rows, cols)
+}
+
 /// Packs `A[m, k] = a[m * rs + k * cs]` (m < rows, k < depth) for an output `cols` wide,
 /// zero-filling the missing rows of the last block. Only called when a kernel is enabled.
 pub(crate) fn pack_a(
