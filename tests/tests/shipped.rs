@@ -253,7 +253,8 @@ fn shipped_core_graphs_are_this_builds_emission() {
 /// disparity from onnxruntime's Conv: both sum the same products in float32, in another order
 /// (register blocks against im2col + SGEMM), and three soft-argmin stages pass the rounding on.
 /// Measured on a 1024 px window: 7.7e-4 px at most, 7e-6 on average; on this sample, with the
-/// hourglasses' upsampling on the runner's kernel too, 1.2e-3 at most, 5.6e-6 on average. A
+/// hourglasses' upsampling on the runner's kernel too, 0.8e-3 to 1.2e-3 at most (as the
+/// epilogue's summation order changed), 5.5e-6 on average. A
 /// wrong tap, pad or weight layout moves disparities by pixels.
 const KERNEL_PARITY_MAX_PX: f32 = 2e-3;
 const KERNEL_PARITY_MEAN_PX: f64 = 1e-4;

@@ -5,8 +5,7 @@
 //! in f32, so the only other change from the f32 path is the summation order.
 
 use crate::geom::{Geom, Parallel, SyncPtr};
-use crate::implicit::leaky_relu;
-use crate::micro::{self, Mat};
+use crate::micro::{self, Mat, Store};
 
 /// 32-bit slab entries (bf16 pairs) a slab is sized for: about 1 MB, as the f32 slabs.
 const SLAB_PAIRS: usize = 256 << 10;
@@ -194,19 +193,14 @@ pub fn conv_fwd_bf16_into(
             // lies inside the slab by construction; the kernel's features were checked.
             unsafe {
                 let dst = yp.get().add((n * g.cout + c0) * osz + (z * oh + oy) * ow);
-                if let Some(b) = b {
-                    for co in 0..cout_g {
-                        std::slice::from_raw_parts_mut(dst.add(co * osz), ow).fill(b[c0 + co]);
-                    }
-                }
                 let c = Mat { ptr: dst, ld: osz };
                 let src = s.as_ptr().add((oy - y0) * slab.line);
-                micro::gemm_bf16((pa, *mr, *nv), cout_g, src, &offs, &c, ow, b.is_some());
-                if let Some(alpha) = leaky {
-                    for co in 0..cout_g {
-                        leaky_relu(std::slice::from_raw_parts_mut(dst.add(co * osz), ow), alpha);
-                    }
-                }
+                let st = Store {
+                    accumulate: false,
+                    bias: b.map(|b| &b[c0..c0 + cout_g]),
+                    leaky,
+                };
+                micro::gemm_bf16((pa, *mr, *nv), cout_g, src, &offs, &c, ow, st);
             }
         }
     });

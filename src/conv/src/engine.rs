@@ -320,7 +320,7 @@ pub fn conv_bwd_data<T: Elem>(g: &Geom, dy: &[T], w: &[T], b: Option<&[T]>) -> V
                             BLayout::Rows(osz),
                             &c,
                             pt,
-                            false,
+                            micro::Store::default(),
                         );
                         col2im(g, dxs, clen, t, &col[..mrows * pt]);
                         continue;

@@ -2,7 +2,7 @@
 //! phase-split padded copy of the input, so no im2col buffer is written.
 
 use crate::geom::{Geom, Parallel, Rayon, SyncPtr};
-use crate::micro::{self, BLayout, Mat};
+use crate::micro::{self, BLayout, Mat, Store};
 
 /// Zero-padded copy of the input in which every (image, channel, depth, row) line of the
 /// padded width `wp` is split into `sw` phases (`col = phase + sw * q` is stored at
@@ -222,8 +222,8 @@ impl<'a> RowJob<'a> {
         }
     }
 
-    /// One output row of group `gi`: bias, the GEMM over the taps from `src`, then the
-    /// activation while the row is still in cache (no second pass over the volume).
+    /// One output row of group `gi`: the GEMM over the taps from `src`, its sums started at the
+    /// bias and passed through the activation as they are stored (no pass over the row after).
     ///
     /// # Safety
     /// `dst` points at the row in channel `gi * cout_g` of an output with channel stride
@@ -232,20 +232,15 @@ impl<'a> RowJob<'a> {
         let g = self.g;
         let (osz, ow, cout_g) = (g.osz(), g.o[2], g.cout_g());
         let c0 = gi * cout_g;
-        if let Some(b) = self.b {
-            for co in 0..cout_g {
-                std::slice::from_raw_parts_mut(dst.add(co * osz), ow).fill(b[c0 + co]);
-            }
-        }
         let c = Mat { ptr: dst, ld: osz };
         let bl = BLayout::Offsets(self.offs);
         let (pa, kc) = (&self.packs[gi], g.kc());
-        micro::gemm_packed(pa, cout_g, kc, src, bl, &c, ow, self.b.is_some());
-        if let Some(alpha) = self.leaky {
-            for co in 0..cout_g {
-                leaky_relu(std::slice::from_raw_parts_mut(dst.add(co * osz), ow), alpha);
-            }
-        }
+        let st = Store {
+            accumulate: false,
+            bias: self.b.map(|b| &b[c0..c0 + cout_g]),
+            leaky: self.leaky,
+        };
+        micro::gemm_packed(pa, cout_g, kc, src, bl, &c, ow, st);
     }
 }
 

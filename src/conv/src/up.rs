@@ -7,7 +7,7 @@
 //! reached about 25 GFLOP/s on these nodes.
 
 use crate::geom::{Parallel, SyncPtr};
-use crate::micro::{self, BLayout, Mat, Packed};
+use crate::micro::{self, BLayout, Mat, Packed, Store};
 
 /// The shape of one upsampling transposed convolution: weights `[cin, cout, 3, 3, 3]`, input
 /// `[n, cin, d, h, w]`, output `[n, cout, 2d, 2h, 2w]`.
@@ -128,7 +128,8 @@ pub fn conv_up_into(
                 unsafe {
                     let src = xp.as_ptr().add(base);
                     let bl = BLayout::Offsets(&ph.offs);
-                    micro::gemm_packed(&ph.pack, g.cout, ph.offs.len(), src, bl, &c, wi, false);
+                    let st = Store::default();
+                    micro::gemm_packed(&ph.pack, g.cout, ph.offs.len(), src, bl, &c, wi, st);
                 }
                 for co in 0..g.cout {
                     let bias = b.map_or(0.0, |b| b[co]);

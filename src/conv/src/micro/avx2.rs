@@ -2,7 +2,7 @@
 //! (the rest hold the B vectors and the broadcast A value). Full-width column blocks use plain
 //! loads; only the last, partial block of a row pays for masked loads and stores.
 
-use super::pack::{BLayout, BRows, Mat, Offs, Packed, Strided};
+use super::pack::{BLayout, BRows, Mat, Offs, Packed, Store, Strided};
 use std::arch::x86_64::*;
 
 /// Rows of C per block in [`gemm_at`] (6 x 2 vectors = 12 accumulators).
@@ -19,12 +19,12 @@ pub(super) unsafe fn gemm(
     bl: BLayout<'_>,
     c: &Mat,
     cols: usize,
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     match (pa.mr, pa.nv) {
-        (6, 2) => gemm_v::<6, 2>(&pa.data, rows, depth, b, bl, c, cols, accumulate),
-        (4, 3) => gemm_v::<4, 3>(&pa.data, rows, depth, b, bl, c, cols, accumulate),
-        (12, 1) => gemm_v::<12, 1>(&pa.data, rows, depth, b, bl, c, cols, accumulate),
+        (6, 2) => gemm_v::<6, 2>(&pa.data, rows, depth, b, bl, c, cols, st),
+        (4, 3) => gemm_v::<4, 3>(&pa.data, rows, depth, b, bl, c, cols, st),
+        (12, 1) => gemm_v::<12, 1>(&pa.data, rows, depth, b, bl, c, cols, st),
         s => unreachable!("no kernel for block shape {s:?}"),
     }
 }
@@ -39,7 +39,7 @@ unsafe fn gemm_v<const M: usize, const V: usize>(
     bl: BLayout<'_>,
     c: &Mat,
     cols: usize,
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     let mut n0 = 0;
     while n0 < cols {
@@ -49,23 +49,24 @@ unsafe fn gemm_v<const M: usize, const V: usize>(
             let mr = M.min(rows - bi * M);
             let cp = c.ptr.add(bi * M * c.ld + n0);
             let a = blk.as_ptr();
+            let st = st.rows_from(bi * M);
             let full = left >= 8 * V;
             match (bl, full) {
                 (BLayout::Rows(ld), true) => {
                     let br = Strided(b.add(n0), ld);
-                    block::<M, V, false, _>(a, depth, br, cp, c.ld, mr, mk, accumulate)
+                    block::<M, V, false, _>(a, depth, br, cp, c.ld, mr, mk, st)
                 }
                 (BLayout::Rows(ld), false) => {
                     let br = Strided(b.add(n0), ld);
-                    block::<M, V, true, _>(a, depth, br, cp, c.ld, mr, mk, accumulate)
+                    block::<M, V, true, _>(a, depth, br, cp, c.ld, mr, mk, st)
                 }
                 (BLayout::Offsets(o), true) => {
                     let br = Offs(b.add(n0), o);
-                    block::<M, V, false, _>(a, depth, br, cp, c.ld, mr, mk, accumulate)
+                    block::<M, V, false, _>(a, depth, br, cp, c.ld, mr, mk, st)
                 }
                 (BLayout::Offsets(o), false) => {
                     let br = Offs(b.add(n0), o);
-                    block::<M, V, true, _>(a, depth, br, cp, c.ld, mr, mk, accumulate)
+                    block::<M, V, true, _>(a, depth, br, cp, c.ld, mr, mk, st)
                 }
             }
         }
@@ -83,11 +84,11 @@ unsafe fn load<const MASKED: bool>(p: *const f32, mk: __m256i) -> __m256 {
     }
 }
 
-/// Stores `v` (added to what is there when `accumulate`) at `p`, only the lanes of `mk` when
-/// `MASKED`.
+/// Stores `v` at `p`, only the lanes of `mk` when `MASKED`, added to what is there when
+/// `st.accumulate`.
 #[inline(always)]
-unsafe fn store<const MASKED: bool>(p: *mut f32, mk: __m256i, v: __m256, accumulate: bool) {
-    let v = if accumulate {
+unsafe fn store<const MASKED: bool>(p: *mut f32, mk: __m256i, v: __m256, st: Store<'_>) {
+    let v = if st.accumulate {
         _mm256_add_ps(v, load::<MASKED>(p, mk))
     } else {
         v
@@ -107,12 +108,43 @@ unsafe fn store_rows<const V: usize, const MASKED: bool>(
     ldc: usize,
     mr: usize,
     mk: [__m256i; V],
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     for (i, row) in acc.iter().enumerate().take(mr) {
         let cr = c.add(i * ldc);
         for (j, v) in row.iter().enumerate() {
-            store::<MASKED>(cr.add(8 * j), mk[j], *v, accumulate);
+            store::<MASKED>(cr.add(8 * j), mk[j], *v, st);
+        }
+    }
+    if let Some(alpha) = st.leaky {
+        leaky_rows::<MASKED>(c, ldc, mr, &mk, alpha);
+    }
+}
+
+/// The leaky ReLU of slope `alpha` in [0, 1] over a block just stored (still in L1):
+/// max(v, alpha v) is v * alpha exactly where v < 0. A pass of its own so that the k loop keeps
+/// its registers (as in the AVX-512 kernel, where folding it into the store spilled them).
+#[inline(never)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn leaky_rows<const MASKED: bool>(
+    c: *mut f32,
+    ldc: usize,
+    mr: usize,
+    mk: &[__m256i],
+    alpha: f32,
+) {
+    let a = _mm256_set1_ps(alpha);
+    for i in 0..mr {
+        let cr = c.add(i * ldc);
+        for (j, &m) in mk.iter().enumerate() {
+            let p = cr.add(8 * j);
+            let v = load::<MASKED>(p, m);
+            let v = _mm256_max_ps(v, _mm256_mul_ps(v, a));
+            if MASKED {
+                _mm256_maskstore_ps(p, m, v)
+            } else {
+                _mm256_storeu_ps(p, v)
+            }
         }
     }
 }
@@ -129,10 +161,17 @@ unsafe fn block<const M: usize, const V: usize, const MASKED: bool, R: BRows>(
     ldc: usize,
     mr: usize,
     mk: [__m256i; V],
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     let z = _mm256_setzero_ps();
     let mut acc = [[z; V]; M];
+    if let Some(bias) = st.bias {
+        // a fixed trip count keeps the accumulators in registers (a loop of `mr` rows made
+        // LLVM keep the whole block in memory: 4x slower)
+        for (i, row) in acc.iter_mut().enumerate() {
+            *row = [_mm256_set1_ps(if i < mr { bias[i] } else { 0.0 }); V];
+        }
+    }
     let mut ap = a;
     for k in 0..depth {
         let bp = b.row(k);
@@ -148,7 +187,7 @@ unsafe fn block<const M: usize, const V: usize, const MASKED: bool, R: BRows>(
         }
         ap = ap.add(M);
     }
-    store_rows::<V, MASKED>(&acc, c, ldc, mr, mk, accumulate);
+    store_rows::<V, MASKED>(&acc, c, ldc, mr, mk, st);
 }
 
 /// [`super::dispatch::gemm_at`] on AVX2.
@@ -220,7 +259,11 @@ unsafe fn block_at<const MASKED: bool>(
         }
         bp = bp.add(ldb);
     }
-    store_rows::<2, MASKED>(&acc, c, ldc, mr, mk, accumulate);
+    let st = Store {
+        accumulate,
+        ..Store::default()
+    };
+    store_rows::<2, MASKED>(&acc, c, ldc, mr, mk, st);
 }
 
 /// Lane masks (all bits set = active) for the first `nc` columns of `V` vectors.

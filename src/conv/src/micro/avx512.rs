@@ -1,7 +1,7 @@
 //! The AVX-512 kernels: 16-lane vectors, 24 accumulators per block, masked loads and stores
 //! at row ends.
 
-use super::pack::{BLayout, BRows, Mat, Offs, Packed, Strided};
+use super::pack::{BLayout, BRows, Mat, Offs, Packed, Store, Strided};
 use std::arch::x86_64::*;
 
 /// Rows of C per block in [`gemm_at`] (12 x 2 vectors = 24 accumulators).
@@ -18,12 +18,12 @@ pub(super) unsafe fn gemm(
     bl: BLayout<'_>,
     c: &Mat,
     cols: usize,
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     match (pa.mr, pa.nv) {
-        (8, 3) => gemm_v::<8, 3>(&pa.data, rows, depth, b, bl, c, cols, accumulate),
-        (6, 4) => gemm_v::<6, 4>(&pa.data, rows, depth, b, bl, c, cols, accumulate),
-        (12, 2) => gemm_v::<12, 2>(&pa.data, rows, depth, b, bl, c, cols, accumulate),
+        (8, 3) => gemm_v::<8, 3>(&pa.data, rows, depth, b, bl, c, cols, st),
+        (6, 4) => gemm_v::<6, 4>(&pa.data, rows, depth, b, bl, c, cols, st),
+        (12, 2) => gemm_v::<12, 2>(&pa.data, rows, depth, b, bl, c, cols, st),
         s => unreachable!("no kernel for block shape {s:?}"),
     }
 }
@@ -38,7 +38,7 @@ unsafe fn gemm_v<const M: usize, const V: usize>(
     bl: BLayout<'_>,
     c: &Mat,
     cols: usize,
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     let mut n0 = 0;
     while n0 < cols {
@@ -47,27 +47,14 @@ unsafe fn gemm_v<const M: usize, const V: usize>(
             let mr = M.min(rows - bi * M);
             let cp = c.ptr.add(bi * M * c.ld + n0);
             let a = blk.as_ptr();
+            let st = st.rows_from(bi * M);
             match bl {
-                BLayout::Rows(ld) => block::<M, V, _>(
-                    a,
-                    depth,
-                    Strided(b.add(n0), ld),
-                    cp,
-                    c.ld,
-                    mr,
-                    masks,
-                    accumulate,
-                ),
-                BLayout::Offsets(o) => block::<M, V, _>(
-                    a,
-                    depth,
-                    Offs(b.add(n0), o),
-                    cp,
-                    c.ld,
-                    mr,
-                    masks,
-                    accumulate,
-                ),
+                BLayout::Rows(ld) => {
+                    block::<M, V, _>(a, depth, Strided(b.add(n0), ld), cp, c.ld, mr, masks, st)
+                }
+                BLayout::Offsets(o) => {
+                    block::<M, V, _>(a, depth, Offs(b.add(n0), o), cp, c.ld, mr, masks, st)
+                }
             }
         }
         n0 += 16 * V;
@@ -86,10 +73,17 @@ unsafe fn block<const M: usize, const V: usize, R: BRows>(
     ldc: usize,
     mr: usize,
     mk: [__mmask16; V],
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     let z = _mm512_setzero_ps();
     let mut acc = [[z; V]; M];
+    if let Some(bias) = st.bias {
+        // a fixed trip count keeps the accumulators in registers (a loop of `mr` rows made
+        // LLVM keep the whole block in memory: 4x slower)
+        for (i, row) in acc.iter_mut().enumerate() {
+            *row = [_mm512_set1_ps(if i < mr { bias[i] } else { 0.0 }); V];
+        }
+    }
     let mut ap = a;
     for k in 0..depth {
         let bp = b.row(k);
@@ -105,7 +99,7 @@ unsafe fn block<const M: usize, const V: usize, R: BRows>(
         }
         ap = ap.add(M);
     }
-    store_rows(&acc, c, ldc, mr, mk, accumulate);
+    store_rows(&acc, c, ldc, mr, mk, st);
 }
 
 /// [`super::dispatch::gemm_at`] on AVX-512.
@@ -172,11 +166,16 @@ unsafe fn block_at(
         }
         bp = bp.add(ldb);
     }
-    store_rows(&acc, c, ldc, mr, mk, accumulate);
+    let st = Store {
+        accumulate,
+        ..Store::default()
+    };
+    store_rows(&acc, c, ldc, mr, mk, st);
 }
 
-/// Stores the first `mr` rows of an accumulator block at `c` (row stride `ldc`), added to what
-/// is there when `accumulate`, only the lanes of `mk`.
+/// Stores the first `mr` rows of an accumulator block at `c` (row stride `ldc`), only the
+/// lanes of `mk`: added to what is there when `st.accumulate`, then through `st.leaky`'s
+/// activation ([`leaky_rows`]).
 #[inline]
 #[target_feature(enable = "avx512f")]
 pub(super) unsafe fn store_rows<const V: usize>(
@@ -185,18 +184,39 @@ pub(super) unsafe fn store_rows<const V: usize>(
     ldc: usize,
     mr: usize,
     mk: [__mmask16; V],
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     for (i, row) in acc.iter().enumerate().take(mr) {
         let cr = c.add(i * ldc);
         for (j, v) in row.iter().enumerate() {
             let p = cr.add(16 * j);
-            let v = if accumulate {
+            let v = if st.accumulate {
                 _mm512_add_ps(*v, _mm512_maskz_loadu_ps(mk[j], p))
             } else {
                 *v
             };
             _mm512_mask_storeu_ps(p, mk[j], v);
+        }
+    }
+    if let Some(alpha) = st.leaky {
+        leaky_rows(c, ldc, mr, &mk, alpha);
+    }
+}
+
+/// The leaky ReLU of slope `alpha` in [0, 1] over a block just stored (still in L1):
+/// max(v, alpha v) is v * alpha exactly where v < 0. A pass of its own, not a step of the
+/// store: applied to the accumulators it cost the kernel registers, and the spills inside the k
+/// loop made it 2-4x slower.
+#[inline(never)]
+#[target_feature(enable = "avx512f")]
+unsafe fn leaky_rows(c: *mut f32, ldc: usize, mr: usize, mk: &[__mmask16], alpha: f32) {
+    let a = _mm512_set1_ps(alpha);
+    for i in 0..mr {
+        let cr = c.add(i * ldc);
+        for (j, &m) in mk.iter().enumerate() {
+            let p = cr.add(16 * j);
+            let v = _mm512_maskz_loadu_ps(m, p);
+            _mm512_mask_storeu_ps(p, m, _mm512_max_ps(v, _mm512_mul_ps(v, a)));
         }
     }
 }

@@ -4,7 +4,7 @@
 //! issues at the f32 FMA's rate and does twice its multiply-adds.
 
 use super::avx512::{lane_masks, store_rows};
-use super::pack::Mat;
+use super::pack::{Mat, Store};
 use std::arch::x86_64::*;
 
 /// `C[0..rows, 0..cols] (+)= A * B` over `pairs` tap pairs: A packed as `[block][pair][mr]`
@@ -23,12 +23,12 @@ pub(crate) unsafe fn gemm(
     offs: &[usize],
     c: &Mat,
     cols: usize,
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     match (mr, nv) {
-        (8, 3) => gemm_v::<8, 3>(pa, rows, pairs, b, offs, c, cols, accumulate),
-        (6, 4) => gemm_v::<6, 4>(pa, rows, pairs, b, offs, c, cols, accumulate),
-        (12, 2) => gemm_v::<12, 2>(pa, rows, pairs, b, offs, c, cols, accumulate),
+        (8, 3) => gemm_v::<8, 3>(pa, rows, pairs, b, offs, c, cols, st),
+        (6, 4) => gemm_v::<6, 4>(pa, rows, pairs, b, offs, c, cols, st),
+        (12, 2) => gemm_v::<12, 2>(pa, rows, pairs, b, offs, c, cols, st),
         s => unreachable!("no bf16 kernel for block shape {s:?}"),
     }
 }
@@ -43,7 +43,7 @@ unsafe fn gemm_v<const M: usize, const V: usize>(
     offs: &[usize],
     c: &Mat,
     cols: usize,
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     let mut n0 = 0;
     while n0 < cols {
@@ -51,6 +51,7 @@ unsafe fn gemm_v<const M: usize, const V: usize>(
         for (bi, blk) in pa.chunks(pairs * M).enumerate() {
             let mr = M.min(rows - bi * M);
             let cp = c.ptr.add(bi * M * c.ld + n0);
+            let st = st.rows_from(bi * M);
             block::<M, V>(
                 blk.as_ptr(),
                 pairs,
@@ -59,7 +60,7 @@ unsafe fn gemm_v<const M: usize, const V: usize>(
                 c.ld,
                 mr,
                 masks,
-                accumulate,
+                st,
             );
         }
         n0 += 16 * V;
@@ -78,11 +79,18 @@ unsafe fn block<const M: usize, const V: usize>(
     ldc: usize,
     mr: usize,
     mk: [__mmask16; V],
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     let z = _mm512_setzero_ps();
     let zb: __m512bh = std::mem::transmute(_mm512_setzero_si512());
     let mut acc = [[z; V]; M];
+    if let Some(bias) = st.bias {
+        // a fixed trip count keeps the accumulators in registers (a loop of `mr` rows made
+        // LLVM keep the whole block in memory: 4x slower)
+        for (i, row) in acc.iter_mut().enumerate() {
+            *row = [_mm512_set1_ps(if i < mr { bias[i] } else { 0.0 }); V];
+        }
+    }
     let mut ap = a;
     for &o in &offs[..pairs] {
         let bp = b.add(o);
@@ -99,7 +107,7 @@ unsafe fn block<const M: usize, const V: usize>(
         }
         ap = ap.add(M);
     }
-    store_rows(&acc, c, ldc, mr, mk, accumulate);
+    store_rows(&acc, c, ldc, mr, mk, st);
 }
 
 /// Converts `lo[x]`, `hi[x]` (x < n) to bf16 pairs in `dst[x]` (`lo` in the low half), rounding

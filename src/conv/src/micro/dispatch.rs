@@ -1,9 +1,9 @@
 //! Entry points: run the kernel of the instruction set the operands were packed for.
 
 use super::isa::Isa;
-use super::pack::{BLayout, Mat, Packed};
+use super::pack::{BLayout, Mat, Packed, Store};
 
-/// `C[0..rows, 0..cols] (+)= A * B` with A from `pack_a` (`depth` = k).
+/// `C[0..rows, 0..cols] (+)= A * B` with A from `pack_a` (`depth` = k), stored as `st` says.
 ///
 /// # Safety
 /// A kernel must be enabled; `b` must be readable for `depth` rows of `cols` elements and
@@ -17,16 +17,16 @@ pub(crate) unsafe fn gemm_packed(
     bl: BLayout<'_>,
     c: &Mat,
     cols: usize,
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     #[cfg(target_arch = "x86_64")]
     match pa.isa {
-        Isa::Avx512 => super::avx512::gemm(pa, rows, depth, b, bl, c, cols, accumulate),
-        Isa::Avx2 => super::avx2::gemm(pa, rows, depth, b, bl, c, cols, accumulate),
+        Isa::Avx512 => super::avx512::gemm(pa, rows, depth, b, bl, c, cols, st),
+        Isa::Avx2 => super::avx2::gemm(pa, rows, depth, b, bl, c, cols, st),
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (pa, rows, depth, b, bl, c, cols, accumulate);
+        let _ = (pa, rows, depth, b, bl, c, cols, st);
         unreachable!("no register-blocked kernel on a non-x86 target")
     }
 }
@@ -66,7 +66,8 @@ pub(crate) unsafe fn gemm_at(
 }
 
 /// `C[0..rows, 0..cols] (+)= A * B` on the AVX-512 BF16 kernel: A packed as bf16 tap pairs in
-/// blocks of `mr` rows for `nv` vectors, B row k (bf16 pairs) at `b + offs[k]`, one per pair.
+/// blocks of `mr` rows for `nv` vectors, B row k (bf16 pairs) at `b + offs[k]`, one per pair;
+/// stored as `st` says.
 ///
 /// # Safety
 /// `crate::bf16::bf16_kernel()` holds; B rows are readable for `cols` pairs, `c` writable.
@@ -78,13 +79,13 @@ pub(crate) unsafe fn gemm_bf16(
     offs: &[usize],
     c: &Mat,
     cols: usize,
-    accumulate: bool,
+    st: Store<'_>,
 ) {
     #[cfg(target_arch = "x86_64")]
-    super::avx512bf::gemm(pa, rows, offs.len(), b, offs, c, cols, accumulate);
+    super::avx512bf::gemm(pa, rows, offs.len(), b, offs, c, cols, st);
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (pa, rows, b, offs, c, cols, accumulate);
+        let _ = (pa, rows, b, offs, c, cols, st);
         unreachable!("no bf16 kernel on a non-x86 target")
     }
 }

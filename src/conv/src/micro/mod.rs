@@ -17,4 +17,4 @@ mod pack;
 
 pub(crate) use dispatch::{gemm_at, gemm_bf16, gemm_packed, interleave_bf16};
 pub(crate) use isa::{enabled, wide};
-pub(crate) use pack::{avx512_shape, pack_a, BLayout, Mat, Packed};
+pub(crate) use pack::{avx512_shape, pack_a, BLayout, Mat, Packed, Store};

@@ -59,6 +59,29 @@ pub(crate) fn pack_a(
     Packed { data, mr, nv, isa }
 }
 
+/// What a kernel does with its sums as it stores a block of C: the convolution's epilogue,
+/// applied while the block is in registers instead of in passes over the output afterwards
+/// (those passes, a bias fill and a scalar activation loop, took 8 % of a scene's time).
+#[derive(Clone, Copy, Default)]
+pub(crate) struct Store<'a> {
+    /// Add the sums to what C holds (else overwrite it).
+    pub accumulate: bool,
+    /// Start row m's sums at `bias[m]` (one value per row of C).
+    pub bias: Option<&'a [f32]>,
+    /// Apply a leaky ReLU of this slope in [0, 1] (0: ReLU) to what is stored.
+    pub leaky: Option<f32>,
+}
+
+impl Store<'_> {
+    /// The same epilogue for the rows of C from `m0` on.
+    pub(super) fn rows_from(self, m0: usize) -> Self {
+        Store {
+            bias: self.bias.map(|b| &b[m0..]),
+            ..self
+        }
+    }
+}
+
 /// Output matrix: pointer and row stride in elements.
 pub(crate) struct Mat {
     /// First element.
