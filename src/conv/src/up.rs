@@ -32,7 +32,7 @@ fn taps(phase: usize) -> &'static [(usize, usize)] {
     }
 }
 
-/// One phase's packed weights and tap-row offsets into the padded input.
+/// One phase's packed weights and tap-row offsets into a work item's slab.
 struct Phase {
     pack: Packed,
     offs: Vec<usize>,
@@ -65,20 +65,23 @@ fn phase(g: &UpGeom, w: &[f32], (pz, py, px): (usize, usize, usize), pad: [usize
     }
 }
 
-/// The input of image `n` with one zero plane, row and column appended on each axis.
-fn padded(g: &UpGeom, x: &[f32], n: usize, pad: [usize; 3]) -> Vec<f32> {
+/// The input lines output row (`jz`, `jy`) of image `n` reads: planes `jz`, `jz + 1` and rows
+/// `jy`, `jy + 1` of every channel, each line with one zero appended, lines past the input's
+/// far planes or rows zero (`[cin][2][2][w + 1]`, the layout of `pad`). A slab per work item
+/// rather than one padded copy of the whole input: about 15 MB less peak memory.
+fn slab(g: &UpGeom, x: &[f32], n: usize, (jz, jy): (usize, usize), s: &mut [f32]) {
     let [d, h, w] = g.i;
-    let [dp, hp, wp] = pad;
-    let mut p = vec![0.0f32; g.cin * dp * hp * wp];
+    s.fill(0.0);
     for c in 0..g.cin {
-        for z in 0..d {
-            for y in 0..h {
-                let src = &x[(((n * g.cin + c) * d + z) * h + y) * w..][..w];
-                p[((c * dp + z) * hp + y) * wp..][..w].copy_from_slice(src);
+        for (dz, z) in [(0, jz), (1, jz + 1)] {
+            for (dy, y) in [(0, jy), (1, jy + 1)] {
+                if z < d && y < h {
+                    let src = &x[(((n * g.cin + c) * d + z) * h + y) * w..][..w];
+                    s[((c * 2 + dz) * 2 + dy) * (w + 1)..][..w].copy_from_slice(src);
+                }
             }
         }
     }
-    p
 }
 
 /// The transposed convolution of f32 data written into `y` (`n * cout * 8 * d * h * w` values,
@@ -102,19 +105,18 @@ pub fn conv_up_into(
     assert_eq!(w.len(), g.cin * g.cout * 27, "weight buffer size");
     assert_eq!(y.len(), g.n * g.cout * od * oh * ow, "output buffer size");
     assert!(b.is_none_or(|b| b.len() == g.cout), "bias size");
-    let pad = [d + 1, h + 1, wi + 1];
+    let pad = [2, 2, wi + 1];
     let phases: Vec<Phase> = (0..8)
         .map(|p| phase(g, w, (p >> 2, (p >> 1) & 1, p & 1), pad))
         .collect();
     let osz = od * oh * ow;
     let yp = SyncPtr(y.as_mut_ptr());
     for n in 0..g.n {
-        let xp = padded(g, x, n, pad);
         // one item per output row (z, y): both x phases of its row, so no two items share a row
         par.for_each(od * oh, &|it| {
             let (oz, oy) = (it / oh, it % oh);
-            let (jz, jy) = (oz / 2, oy / 2);
-            let base = (jz * pad[1] + jy) * pad[2];
+            let mut xs = vec![0.0f32; g.cin * 4 * pad[2]];
+            slab(g, x, n, (oz / 2, oy / 2), &mut xs);
             let mut row = vec![0.0f32; g.cout * wi];
             for px in 0..2 {
                 let ph = &phases[(oz % 2) << 2 | (oy % 2) << 1 | px];
@@ -122,11 +124,11 @@ pub fn conv_up_into(
                     ptr: row.as_mut_ptr(),
                     ld: wi,
                 };
-                // SAFETY: a kernel is enabled (asserted); every tap row `base + offs[k] + x`
-                // (x < wi) lies inside the padded input, whose far planes are zero; `row` holds
-                // cout rows of wi.
+                // SAFETY: a kernel is enabled (asserted); every tap row `offs[k] + x` (x < wi)
+                // lies inside the slab, whose lines past the input are zero; `row` holds cout
+                // rows of wi.
                 unsafe {
-                    let src = xp.as_ptr().add(base);
+                    let src = xs.as_ptr();
                     let bl = BLayout::Offsets(&ph.offs);
                     let st = Store::default();
                     micro::gemm_packed(&ph.pack, g.cout, ph.offs.len(), src, bl, &c, wi, st);
