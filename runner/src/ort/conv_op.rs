@@ -46,6 +46,15 @@ impl Conv3dOp {
     }
 }
 
+/// Conv's and ConvTranspose's inputs, as both operators take them: X, W and an optional B.
+fn conv_inputs() -> [OperatorInput; 3] {
+    [
+        OperatorInput::required(TensorElementType::Float32),
+        OperatorInput::required(TensorElementType::Float32),
+        OperatorInput::optional(TensorElementType::Float32),
+    ]
+}
+
 fn err(msg: String) -> ort::Error {
     ort::Error::new(msg)
 }
@@ -64,6 +73,15 @@ fn three(v: Option<Vec<i64>>, default: usize, what: &str) -> ort::Result<[usize;
     }
 }
 
+/// A node's kernel shape, pads (the begin half) and strides.
+fn window_attrs(kctx: &KernelContext<'_>) -> ort::Result<[[usize; 3]; 3]> {
+    Ok([
+        three(kctx.get::<Vec<i64>>("kernel_shape"), 0, "kernel_shape")?,
+        three(kctx.get::<Vec<i64>>("pads"), 0, "pads")?,
+        three(kctx.get::<Vec<i64>>("strides"), 1, "strides")?,
+    ])
+}
+
 impl Operator for Conv3dOp {
     type Kernel<'attr> = BoxedKernel<'attr>;
 
@@ -72,11 +90,7 @@ impl Operator for Conv3dOp {
     }
 
     fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        [
-            OperatorInput::required(TensorElementType::Float32),
-            OperatorInput::required(TensorElementType::Float32),
-            OperatorInput::optional(TensorElementType::Float32),
-        ]
+        conv_inputs()
     }
 
     fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
@@ -87,9 +101,7 @@ impl Operator for Conv3dOp {
         &self,
         kctx: &KernelContext<'attr>,
     ) -> ort::Result<Self::Kernel<'attr>> {
-        let k = three(kctx.get::<Vec<i64>>("kernel_shape"), 0, "kernel_shape")?;
-        let p = three(kctx.get::<Vec<i64>>("pads"), 0, "pads")?;
-        let s = three(kctx.get::<Vec<i64>>("strides"), 1, "strides")?;
+        let [k, p, s] = window_attrs(kctx)?;
         let groups = kctx.get::<i64>("group").unwrap_or(1);
         let groups = usize::try_from(groups)
             .ok()
@@ -236,11 +248,7 @@ impl Operator for ConvUp3dOp {
     }
 
     fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        [
-            OperatorInput::required(TensorElementType::Float32),
-            OperatorInput::required(TensorElementType::Float32),
-            OperatorInput::optional(TensorElementType::Float32),
-        ]
+        conv_inputs()
     }
 
     fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
@@ -251,9 +259,7 @@ impl Operator for ConvUp3dOp {
         &self,
         kctx: &KernelContext<'attr>,
     ) -> ort::Result<Self::Kernel<'attr>> {
-        let k = three(kctx.get::<Vec<i64>>("kernel_shape"), 0, "kernel_shape")?;
-        let p = three(kctx.get::<Vec<i64>>("pads"), 0, "pads")?;
-        let s = three(kctx.get::<Vec<i64>>("strides"), 1, "strides")?;
+        let [k, p, s] = window_attrs(kctx)?;
         let op = three(kctx.get::<Vec<i64>>("output_padding"), 0, "output_padding")?;
         if (k, p, s, op) != ([3; 3], [1; 3], [2; 3], [1; 3]) {
             return Err(err(format!(

@@ -119,18 +119,27 @@ fn ints(attr: &[Field<'_>]) -> Result<Vec<i64>, Malformed> {
     Ok(v)
 }
 
+/// An AttributeProto's own fields, its name and its int64 list.
+type Attribute<'a> = (Vec<Field<'a>>, &'a [u8], Vec<i64>);
+
+/// The parts of the AttributeProto in field `a`.
+fn attribute<'a>(a: &Field<'a>) -> Result<Attribute<'a>, Malformed> {
+    let attr = fields(a.payload)?;
+    let name = attr
+        .iter()
+        .find(|f| f.num == 1)
+        .map_or(&[][..], |f| f.payload);
+    let v = ints(&attr)?;
+    Ok((attr, name, v))
+}
+
 /// Whether a Conv node's attributes are a case the kernel computes exactly as onnxruntime's
 /// Conv does, and faster: a 3-D kernel wider than 1 on every axis, symmetric explicit padding,
 /// no dilation. Anything else stays Conv.
 fn eligible(node: &[Field<'_>]) -> Result<bool, Malformed> {
     let mut kernel = None;
     for a in node.iter().filter(|f| f.num == 5 && f.wire == 2) {
-        let attr = fields(a.payload)?;
-        let name = attr
-            .iter()
-            .find(|f| f.num == 1)
-            .map_or(&[][..], |f| f.payload);
-        let v = ints(&attr)?;
+        let (attr, name, v) = attribute(a)?;
         match name {
             // a 1x1x1 kernel is a plain GEMM that onnxruntime runs without an im2col buffer,
             // faster than the implicit-GEMM kernel whose k loop it would leave nearly empty
@@ -173,12 +182,7 @@ fn eligible(node: &[Field<'_>]) -> Result<bool, Malformed> {
 fn eligible_up(node: &[Field<'_>]) -> Result<bool, Malformed> {
     let mut seen = 0;
     for a in node.iter().filter(|f| f.num == 5 && f.wire == 2) {
-        let attr = fields(a.payload)?;
-        let name = attr
-            .iter()
-            .find(|f| f.num == 1)
-            .map_or(&[][..], |f| f.payload);
-        let v = ints(&attr)?;
+        let (attr, name, v) = attribute(a)?;
         let want: &[i64] = match name {
             b"kernel_shape" => &[3, 3, 3],
             b"strides" => &[2, 2, 2],

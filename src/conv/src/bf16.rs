@@ -6,6 +6,7 @@
 
 use crate::geom::{Geom, Parallel, SyncPtr};
 use crate::micro::{self, Mat, Store};
+use crate::slab::Slab;
 
 /// 32-bit slab entries (bf16 pairs) a slab is sized for: about 1 MB, as the f32 slabs.
 const SLAB_PAIRS: usize = 256 << 10;
@@ -44,48 +45,19 @@ fn has_bf16() -> bool {
     false
 }
 
-/// The slab geometry in pairs: output rows per item and strides (`[pair][kd][row][line]`).
+/// The slab geometry in pairs of input channels (see [`Slab`]).
 struct PairSlab {
     pairs: usize,
-    rows: usize,
-    line: usize,
-    plane: usize,
-    chan: usize,
+    s: Slab,
 }
 
 impl PairSlab {
     fn new(g: &Geom) -> Self {
-        let [kd, kh, _] = g.k;
         let pairs = g.cin_g().div_ceil(2);
-        let line = g.i[2] + 2 * g.p[2];
-        let per_row = pairs * kd * line;
-        let rows = (SLAB_PAIRS / per_row.max(1))
-            .saturating_sub(kh - 1)
-            .clamp(1, g.o[1]);
-        let plane = (rows + kh - 1) * line;
         PairSlab {
             pairs,
-            rows,
-            line,
-            plane,
-            chan: kd * plane,
+            s: Slab::sized(g, pairs, SLAB_PAIRS),
         }
-    }
-
-    /// Offset of tap pair (pair, kz, ky, kx) from output pixel 0 of the slab's first row.
-    fn tap_offsets(&self, g: &Geom) -> Vec<usize> {
-        let [kd, kh, kw] = g.k;
-        let mut offs = Vec::with_capacity(self.pairs * g.kvol());
-        for c in 0..self.pairs {
-            for kz in 0..kd {
-                for ky in 0..kh {
-                    for kx in 0..kw {
-                        offs.push(c * self.chan + kz * self.plane + ky * self.line + kx);
-                    }
-                }
-            }
-        }
-        offs
     }
 
     /// The zero-padded bf16 slab of image `n`, group `gi`, output depth `z`, rows from `y0`.
@@ -101,20 +73,21 @@ impl PairSlab {
         let [id, ih, iw] = g.i;
         let [pd, ph, pw] = g.p;
         let [kd, kh, _] = g.k;
-        let mut s = vec![0u32; self.pairs * self.chan];
+        let sl = &self.s;
+        let mut s = vec![0u32; self.pairs * sl.chan];
         for c in 0..self.pairs {
             let ch = |ci: usize| (n * g.cin + gi * g.cin_g() + ci) * id;
             for kz in 0..kd {
                 let Some(zi) = (z + kz).checked_sub(pd).filter(|&v| v < id) else {
                     continue;
                 };
-                for r in 0..self.rows + kh - 1 {
+                for r in 0..sl.rows + kh - 1 {
                     let Some(yi) = (y0 + r).checked_sub(ph).filter(|&v| v < ih) else {
                         continue;
                     };
                     let row = |ci: usize| x[((ch(ci) + zi) * ih + yi) * iw..][..iw].as_ptr();
                     let hi = (2 * c + 1 < g.cin_g()).then(|| row(2 * c + 1));
-                    let at = c * self.chan + kz * self.plane + r * self.line + pw;
+                    let at = c * sl.chan + kz * sl.plane + r * sl.line + pw;
                     micro::interleave_bf16(row(2 * c), hi, s[at..at + iw].as_mut_ptr(), iw);
                 }
             }
@@ -174,27 +147,27 @@ pub fn conv_fwd_bf16_into(
     let [od, oh, ow] = g.o;
     let (osz, cout_g) = (g.osz(), g.cout_g());
     let slab = PairSlab::new(g);
-    let offs = slab.tap_offsets(g);
+    let offs = slab.s.tap_offsets(g, slab.pairs);
     let packs: Vec<_> = (0..g.groups)
         .map(|gi| pack_pairs(g, w, gi, &slab))
         .collect();
-    let blocks = oh.div_ceil(slab.rows);
+    let blocks = oh.div_ceil(slab.s.rows);
     let yp = SyncPtr(y.as_mut_ptr());
     par.for_each(g.n * g.groups * od * blocks, &|it| {
         let (yb, z) = (it % blocks, (it / blocks) % od);
         let (n, gi) = (it / blocks / od / g.groups, (it / blocks / od) % g.groups);
-        let y0 = yb * slab.rows;
+        let y0 = yb * slab.s.rows;
         // SAFETY: bf16_kernel() was asserted above.
         let s = unsafe { slab.fill(g, x, (n, gi, z, y0)) };
         let c0 = gi * cout_g;
         let (pa, mr, nv) = &packs[gi];
-        for oy in y0..(y0 + slab.rows).min(oh) {
+        for oy in y0..(y0 + slab.s.rows).min(oh) {
             // SAFETY: item (n, gi, z, yb) alone writes these output rows; every tap of the row
             // lies inside the slab by construction; the kernel's features were checked.
             unsafe {
                 let dst = yp.get().add((n * g.cout + c0) * osz + (z * oh + oy) * ow);
                 let c = Mat { ptr: dst, ld: osz };
-                let src = s.as_ptr().add((oy - y0) * slab.line);
+                let src = s.as_ptr().add((oy - y0) * slab.s.line);
                 let st = Store {
                     accumulate: false,
                     bias: b.map(|b| &b[c0..c0 + cout_g]),

@@ -12,20 +12,26 @@ use crate::implicit::RowJob;
 const SLAB_FLOATS: usize = 256 << 10;
 
 /// The slab geometry of one convolution: output rows per item and the strides inside a slab
-/// (`[channel][kernel depth][row][padded line]`).
-struct Slab {
-    rows: usize,
-    line: usize,
-    plane: usize,
-    chan: usize,
+/// (`[channel][kernel depth][row][padded line]`), in slab entries (f32 values here, bf16
+/// pairs in [`crate::bf16`], whose channels are pairs of input channels).
+pub(crate) struct Slab {
+    pub(crate) rows: usize,
+    pub(crate) line: usize,
+    pub(crate) plane: usize,
+    pub(crate) chan: usize,
 }
 
 impl Slab {
     fn new(g: &Geom) -> Self {
+        Self::sized(g, g.cin_g(), SLAB_FLOATS)
+    }
+
+    /// The geometry for `channels` slab channels in about `budget` entries.
+    pub(crate) fn sized(g: &Geom, channels: usize, budget: usize) -> Self {
         let [kd, kh, _] = g.k;
         let line = g.i[2] + 2 * g.p[2];
-        let per_row = g.cin_g() * kd * line;
-        let rows = (SLAB_FLOATS / per_row.max(1))
+        let per_row = channels * kd * line;
+        let rows = (budget / per_row.max(1))
             .saturating_sub(kh - 1)
             .clamp(1, g.o[1]);
         let plane = (rows + kh - 1) * line;
@@ -38,11 +44,11 @@ impl Slab {
     }
 
     /// Offset of kernel row (c, kz, ky, kx) from output pixel 0 of the slab's first row, in the
-    /// weights' order.
-    fn tap_offsets(&self, g: &Geom) -> Vec<usize> {
+    /// weights' order, for `channels` slab channels.
+    pub(crate) fn tap_offsets(&self, g: &Geom, channels: usize) -> Vec<usize> {
         let [kd, kh, kw] = g.k;
-        let mut offs = Vec::with_capacity(g.kc());
-        for c in 0..g.cin_g() {
+        let mut offs = Vec::with_capacity(channels * g.kvol());
+        for c in 0..channels {
             for kz in 0..kd {
                 for ky in 0..kh {
                     for kx in 0..kw {
@@ -93,7 +99,7 @@ pub(crate) fn conv_fwd_slabs(
     let [od, oh, ow] = g.o;
     let (osz, cout_g) = (g.osz(), g.cout_g());
     let slab = Slab::new(g);
-    let offs = slab.tap_offsets(g);
+    let offs = slab.tap_offsets(g, g.cin_g());
     let job = RowJob::new(g, w, &offs, b, leaky);
     let blocks = oh.div_ceil(slab.rows);
     let yp = SyncPtr(y.as_mut_ptr());

@@ -5,21 +5,13 @@
 
 use cbem_conv::{bf16_kernel, conv_fwd_bf16_into, from_bf16, to_bf16, Geom, Rayon};
 
+mod common;
+use common::values;
+
 /// Bound on |got - want| relative to the sum of |terms| (bias included): an f32 sum of K
 /// terms is off by at most K * 2^-24 of that sum, and the largest K here is 17 x 27 = 459
 /// (459 x 6e-8 = 2.7e-5).
 const SUM_ORDER_TOL: f64 = 3e-5;
-
-/// Deterministic values in [-1, 1) (a 32-bit LCG), so that the test needs no RNG crate.
-fn values(n: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed;
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            (s >> 8) as f32 / (1u32 << 23) as f32 - 1.0
-        })
-        .collect()
-}
 
 fn geom(n: usize, (cin, cout, groups): (usize, usize, usize), i: [usize; 3], p: usize) -> Geom {
     Geom {

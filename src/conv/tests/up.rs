@@ -4,20 +4,12 @@
 
 use cbem_conv::{conv_up_into, fast_kernel, Rayon, UpGeom};
 
+mod common;
+use common::values;
+
 /// Bound on |got - want| relative to the sum of |terms|: an f32 sum of K terms is off by at
 /// most K * 2^-24 of it, and the largest K here is 16 channels x 8 taps = 128 (7.6e-6).
 const SUM_ORDER_TOL: f64 = 1e-5;
-
-/// Deterministic values in [-1, 1) (a 32-bit LCG), so that the test needs no RNG crate.
-fn values(n: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed;
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            (s >> 8) as f32 / (1u32 << 23) as f32 - 1.0
-        })
-        .collect()
-}
 
 /// The input index and kernel tap pairs feeding output `o` along an axis of input size `n`:
 /// o = 2 i - 1 + k.
