@@ -112,14 +112,15 @@ pub fn conv_up_into(
     let osz = od * oh * ow;
     let yp = SyncPtr(y.as_mut_ptr());
     for n in 0..g.n {
-        // one item per output row (z, y): both x phases of its row, so no two items share a row
-        par.for_each(od * oh, &|it| {
-            let (oz, oy) = (it / oh, it % oh);
+        // one item per input row (jz, jy): the four output rows it feeds, both x phases of
+        // each, so no two items share an output row and each slab serves four rows
+        par.for_each(d * h, &|it| {
+            let (jz, jy) = (it / h, it % h);
             let mut xs = vec![0.0f32; g.cin * 4 * pad[2]];
-            slab(g, x, n, (oz / 2, oy / 2), &mut xs);
+            slab(g, x, n, (jz, jy), &mut xs);
             let mut row = vec![0.0f32; g.cout * wi];
-            for px in 0..2 {
-                let ph = &phases[(oz % 2) << 2 | (oy % 2) << 1 | px];
+            for (p, ph) in phases.iter().enumerate() {
+                let (oz, oy, px) = (2 * jz + (p >> 2), 2 * jy + ((p >> 1) & 1), p & 1);
                 let c = Mat {
                     ptr: row.as_mut_ptr(),
                     ld: wi,
@@ -128,14 +129,22 @@ pub fn conv_up_into(
                 // lies inside the slab, whose lines past the input are zero; `row` holds cout
                 // rows of wi.
                 unsafe {
-                    let src = xs.as_ptr();
                     let bl = BLayout::Offsets(&ph.offs);
                     let st = Store::default();
-                    micro::gemm_packed(&ph.pack, g.cout, ph.offs.len(), src, bl, &c, wi, st);
+                    micro::gemm_packed(
+                        &ph.pack,
+                        g.cout,
+                        ph.offs.len(),
+                        xs.as_ptr(),
+                        bl,
+                        &c,
+                        wi,
+                        st,
+                    );
                 }
                 for co in 0..g.cout {
                     let bias = b.map_or(0.0, |b| b[co]);
-                    // SAFETY: item (oz, oy) alone writes output row (oz, oy) of every channel.
+                    // SAFETY: item (jz, jy) alone writes output rows (2 jz + 0/1, 2 jy + 0/1).
                     let dst = unsafe {
                         let at = (n * g.cout + co) * osz + (oz * oh + oy) * ow;
                         std::slice::from_raw_parts_mut(yp.get().add(at), ow)
