@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# Reproduces models/default (since stop 31): models/real's core trained further on the real
+# Reproduces models/default (since stop 34): models/real's core trained further on the real
 # WorldView-3 / GaoFen-7 training pairs of ../shared/data, without ground truth, mixed one to one
 # with crown-rich synthetic city-a pairs whose ground truth is kept (--w-gt 0.05: a small
-# supervised term on those crops only, so that small tall objects are not smoothed away), then a
-# CBEM with the left-right input trained on labelled pairs rendered from the real training views
-# with exact ground truth (cbem render) and on synthetic city-b pairs. docs/DESIGN.md §6.1 says why.
+# supervised term on those crops only, so that small tall objects are not smoothed away), then
+# (since stop 34) 600 steps more of the same with a full-resolution refinement added
+# (--full-refine 16, starting as the identity), then a CBEM with the left-right input trained on
+# labelled pairs rendered from the real training views with exact ground truth (cbem render) and
+# on synthetic city-b pairs. docs/DESIGN.md §6.1 says why.
 #
 #   REAL_DATA=../shared/data bash scripts/train-mixed.sh     # outputs in runs/mixed/
 #
@@ -13,13 +15,16 @@
 # last tenth of the sorted pairs, rounded up: 4 of 39): the three real pairs models/real held out
 # and one synthetic pair. Every step resumes where it stopped: run the script again after a kill.
 # RAYON_NUM_THREADS sets the thread count (all cores when unset). INIT (default models/real) is
-# the core it starts from; models/real itself comes from scripts/train-real.sh.
+# the core it starts from; models/real itself comes from scripts/train-real.sh. REFINE_INIT
+# (default: the first run, $OUT/run) is where the refinement run starts: the stop-34 files started
+# from stop 31's shipped weights, which that first run reproduces (docs/DESIGN.md §6.1).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 SRC="$(cd "${REAL_DATA:-../shared/data}" && pwd)"
 OUT="${MIXED_OUT:-runs/mixed}"
 INIT="${INIT:-models/real}"
+REFINE_INIT="${REFINE_INIT:-$OUT/run}"
 # shellcheck source=lib/real-pairs.sh
 source scripts/lib/real-pairs.sh
 prepare_real_training "$SRC"
@@ -63,17 +68,24 @@ if [ ! -f "$OUT/run/model.safetensors" ]; then
         --steps 600 --epoch-steps 100 --lr 2e-4 --full-res-from 0 --occlusion-from 0 \
         --vshift 1.0 --w-gt 0.05 --out "$OUT/run" $(resume "$OUT/run")
 fi
-[ -f "$OUT/model-core/core.onnx" ] || "$CBEM" export --run "$OUT/run" --out "$OUT/model-core"
-if [ ! -f "$OUT/cbem/cbem.safetensors" ]; then
+if [ ! -f "$OUT/run-refine/model.safetensors" ]; then
     # shellcheck disable=SC2046
-    "$CBEM" train-cbem --core "$OUT/model-core" --labelled "$LAB" --format us3d --preset small \
-        --lr-input --out "$OUT/cbem" $(resume "$OUT/cbem")
+    "$CBEM" train --preset small --seed 14 --init "$REFINE_INIT" --full-refine 16 --data "$MIX" \
+        --format folder --steps 600 --epoch-steps 100 --lr 2e-4 --full-res-from 0 \
+        --occlusion-from 0 --vshift 1.0 --w-gt 0.05 --out "$OUT/run-refine" \
+        $(resume "$OUT/run-refine")
+fi
+[ -f "$OUT/core-refine/core.onnx" ] || "$CBEM" export --run "$OUT/run-refine" --out "$OUT/core-refine"
+if [ ! -f "$OUT/cbem-refine/cbem.safetensors" ]; then
+    # shellcheck disable=SC2046
+    "$CBEM" train-cbem --core "$OUT/core-refine" --labelled "$LAB" --format us3d --preset small \
+        --lr-input --out "$OUT/cbem-refine" $(resume "$OUT/cbem-refine")
 fi
 # the model folder is assembled beside its place and moved in whole; a failed run leaves no part
 trap 'rm -rf "$OUT/model.tmp"' EXIT
 rm -rf "$OUT/model.tmp"
-cp -r "$OUT/model-core" "$OUT/model.tmp"
-"$CBEM" export-cbem --run "$OUT/cbem" --core-model "$OUT/model.tmp"
+cp -r "$OUT/core-refine" "$OUT/model.tmp"
+"$CBEM" export-cbem --run "$OUT/cbem-refine" --core-model "$OUT/model.tmp"
 rm -rf "$OUT/model"
 mv "$OUT/model.tmp" "$OUT/model"
 echo "train-mixed: $(( $(date +%s) - start ))s this session; model in $OUT/model"

@@ -62,15 +62,15 @@ struct CardEpe {
     fused_last: f64,
 }
 
-/// `models/default`'s card (since stop 31: trained on real pairs and on labelled synthetic
-/// pairs full of tall crowns).
+/// `models/default`'s card (since stop 34: trained on real pairs and on labelled synthetic
+/// pairs full of tall crowns, with a full-resolution refinement).
 const DEFAULT_CARD: CardEpe = CardEpe {
-    raw: 1.1199,
-    filtered: 0.9963,
-    filtered_plain: 1.0153,
-    fused: 0.9020,
-    fused_2x: 0.9181,
-    fused_last: 0.9262,
+    raw: 1.1257,
+    filtered: 0.9676,
+    filtered_plain: 0.9911,
+    fused: 0.8801,
+    fused_2x: 0.8953,
+    fused_last: 0.8970,
 };
 /// `models/synthetic`'s card (the default until stop 29, trained on synthetic pairs only).
 const SYNTHETIC_CARD: CardEpe = CardEpe {
