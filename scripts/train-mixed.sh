@@ -16,8 +16,10 @@
 # and one synthetic pair. Every step resumes where it stopped: run the script again after a kill.
 # RAYON_NUM_THREADS sets the thread count (all cores when unset). INIT (default models/real) is
 # the core it starts from; models/real itself comes from scripts/train-real.sh. REFINE_INIT
-# (default: the first run, $OUT/run) is where the refinement run starts: the stop-34 files started
-# from stop 31's shipped weights, which that first run reproduces (docs/DESIGN.md §6.1).
+# (default: the first run, $OUT/run) is where the refinement run starts; any other value skips the
+# first run. The stop-34 files started from stop 31's shipped weights, which that first run
+# reproduces (docs/DESIGN.md §6.1): `git archive d4ec236 models/default | tar -x -C /tmp/s31`,
+# then REFINE_INIT=/tmp/s31/models/default.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -62,7 +64,8 @@ done
 
 start=$(date +%s)
 resume() { [ -f "$1/config.json" ] && echo --resume || true; }
-if [ ! -f "$OUT/run/model.safetensors" ]; then
+# the first step only when the refinement starts from it
+if [ "$REFINE_INIT" = "$OUT/run" ] && [ ! -f "$OUT/run/model.safetensors" ]; then
     # shellcheck disable=SC2046
     "$CBEM" train --preset small --seed 13 --init "$INIT" --data "$MIX" --format folder \
         --steps 600 --epoch-steps 100 --lr 2e-4 --full-res-from 0 --occlusion-from 0 \
