@@ -64,20 +64,17 @@ done
 
 start=$(date +%s)
 resume() { [ -f "$1/config.json" ] && echo --resume || true; }
+mixed_train() { # out seed init extra-args...: the two core steps' shared schedule
+    # shellcheck disable=SC2046
+    "$CBEM" train --preset small --seed "$2" --init "$3" "${@:4}" --data "$MIX" --format folder \
+        --steps 600 --epoch-steps 100 --lr 2e-4 --full-res-from 0 --occlusion-from 0 \
+        --vshift 1.0 --w-gt 0.05 --out "$1" $(resume "$1")
+}
 # the first step only when the refinement starts from it
 if [ "$REFINE_INIT" = "$OUT/run" ] && [ ! -f "$OUT/run/model.safetensors" ]; then
-    # shellcheck disable=SC2046
-    "$CBEM" train --preset small --seed 13 --init "$INIT" --data "$MIX" --format folder \
-        --steps 600 --epoch-steps 100 --lr 2e-4 --full-res-from 0 --occlusion-from 0 \
-        --vshift 1.0 --w-gt 0.05 --out "$OUT/run" $(resume "$OUT/run")
+    mixed_train "$OUT/run" 13 "$INIT"
 fi
-if [ ! -f "$OUT/run-refine/model.safetensors" ]; then
-    # shellcheck disable=SC2046
-    "$CBEM" train --preset small --seed 14 --init "$REFINE_INIT" --full-refine 16 --data "$MIX" \
-        --format folder --steps 600 --epoch-steps 100 --lr 2e-4 --full-res-from 0 \
-        --occlusion-from 0 --vshift 1.0 --w-gt 0.05 --out "$OUT/run-refine" \
-        $(resume "$OUT/run-refine")
-fi
+[ -f "$OUT/run-refine/model.safetensors" ] || mixed_train "$OUT/run-refine" 14 "$REFINE_INIT" --full-refine 16
 [ -f "$OUT/core-refine/core.onnx" ] || "$CBEM" export --run "$OUT/run-refine" --out "$OUT/core-refine"
 if [ ! -f "$OUT/cbem-refine/cbem.safetensors" ]; then
     # shellcheck disable=SC2046
